@@ -147,13 +147,9 @@ class Track:
                 direction = seg.get("direction")
                 slope = seg.get("slope")
                 if direction not in _DIRECTIONS:
-                    raise TrackSpecError(
-                        f"segment {i}: direction must be 'left' or 'right', got {direction!r}"
-                    )
+                    raise TrackSpecError(f"segment {i}: direction must be 'left' or 'right', got {direction!r}")
                 if slope not in _SLOPES:
-                    raise TrackSpecError(
-                        f"segment {i}: slope must be incline, decline or plateau, got {slope!r}"
-                    )
+                    raise TrackSpecError(f"segment {i}: slope must be incline, decline or plateau, got {slope!r}")
                 turn = TurnSpec(angle, str(direction), str(slope))
                 self.turns.append(turn)
                 turn_of_segment[i] = turn
@@ -162,9 +158,7 @@ class Track:
                 raise TrackSpecError(f"segment {i}: kind must be 'straight' or 'turn', got {kind!r}")
             kinds.append(str(kind))
         if kinds[0] != "straight" or kinds[-1] != "straight":
-            raise TrackSpecError(
-                "the first and last segments must be straights (the start line lies between)"
-            )
+            raise TrackSpecError("the first and last segments must be straights (the start line lies between)")
         if len(closing) != 2:
             raise TrackSpecError(f"exactly two straights must be marked closing = true, found {len(closing)}")
         net = sum(t.angle_deg * _DIRECTIONS[t.direction] for t in self.turns)
