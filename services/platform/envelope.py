@@ -51,6 +51,7 @@ from enum import Enum
 from typing import Any
 
 from drivesim.services.platform.kinematics import (
+    NEUTRAL,
     Geometry,
     MotorAngles,
     Pose,
@@ -326,7 +327,7 @@ class MotionLimiter:
         "region",
     )
 
-    def __init__(self, limits: EnvelopeLimits, geometry: Geometry, start: Pose = Pose(0.0, 0.0, 0.0)):
+    def __init__(self, limits: EnvelopeLimits, geometry: Geometry, start: Pose = NEUTRAL):
         self.region = EnvelopeRegion(limits, geometry)
         self.geometry = geometry
         self.dt = limits.frame_period_s
@@ -385,10 +386,8 @@ class MotionLimiter:
         for du in (pitch_part + roll_part, pitch_part - roll_part, g.yaw_gain * d2):
             if abs(du) * scale > motor_step:
                 scale = motor_step / abs(du)
-        if scale >= 1.0:
-            new_r = [x[0], x[1], x[2]]  # reached: land exactly on the (in-C) target
-        else:
-            new_r = [r[0] + scale * d0, r[1] + scale * d1, r[2] + scale * d2]
+        # Within reach: land exactly on the (in-C) target rather than an ulp beside it.
+        new_r = [x[0], x[1], x[2]] if scale >= 1.0 else [r[0] + scale * d0, r[1] + scale * d1, r[2] + scale * d2]
         if new_r == r:
             self._still += 1
         else:
@@ -430,7 +429,7 @@ class Ramp:
 
     __slots__ = ("pos", "vel")
 
-    def __init__(self, start: Pose = Pose(0.0, 0.0, 0.0)) -> None:
+    def __init__(self, start: Pose = NEUTRAL) -> None:
         self.pos: list[float] = list(start)
         self.vel: list[float] = [0.0, 0.0, 0.0]
 
@@ -495,7 +494,7 @@ class Envelope:
 
     __slots__ = ("gate", "limiter", "limits", "target")
 
-    def __init__(self, limits: EnvelopeLimits, geometry: Geometry, start: Pose = Pose(0.0, 0.0, 0.0)):
+    def __init__(self, limits: EnvelopeLimits, geometry: Geometry, start: Pose = NEUTRAL):
         self.limits = limits
         self.gate = CommandGate(limits)
         self.limiter = MotionLimiter(limits, geometry, start)

@@ -33,6 +33,9 @@ class Pose(NamedTuple):
     yaw: float
 
 
+NEUTRAL = Pose(0.0, 0.0, 0.0)
+
+
 class MotorAngles(NamedTuple):
     """Motor (crank) angles in radians, from each motor's centre."""
 
