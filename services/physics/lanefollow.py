@@ -1,0 +1,86 @@
+"""A simple lane follower (pure pursuit steering + proportional speed control with curve preview).
+
+Pure functions of the track and the current vehicle state, so tests, benchmarks and the input
+service's scripted driver can share them. Not a driver model: just good enough to lap the study
+track in a chosen lane at highway speed.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+from drivesim.services.physics.track import Track
+from drivesim.services.physics.vehicle import VehicleControls, VehicleParams
+
+
+class FollowerState(Protocol):
+    """What the follower reads from a state (PhysicsState satisfies it)."""
+
+    x: float
+    y: float
+    heading: float
+    speed: float
+    distance: float
+
+
+def pure_pursuit_steering(
+    track: Track,
+    state: FollowerState,
+    lane: int,
+    params: VehicleParams,
+    lookahead_time: float = 0.9,
+    min_lookahead: float = 8.0,
+) -> float:
+    """Steering-wheel angle (rad) that steers the rear axle onto the lane centre ``lookahead`` ahead."""
+    lookahead = max(min_lookahead, lookahead_time * state.speed)
+    tx, ty = track.point(state.distance + lookahead, track.lane_centre_offset(lane))
+    c, s = math.cos(state.heading), math.sin(state.heading)
+    rear_x = state.x - params.cg_to_rear * c
+    rear_y = state.y - params.cg_to_rear * s
+    dx, dy = tx - rear_x, ty - rear_y
+    local_x = dx * c + dy * s
+    local_y = -dx * s + dy * c
+    dist2 = max(local_x * local_x + local_y * local_y, 1.0)
+    road_wheel = math.atan(2.0 * params.wheelbase * local_y / dist2)
+    limit = params.max_road_wheel_angle
+    return max(-limit, min(limit, road_wheel)) * params.steering_ratio
+
+
+def target_speed_ahead(
+    track: Track,
+    distance: float,
+    speed: float,
+    cruise_speed: float,
+    max_lateral_accel: float = 5.0,
+    preview_time: float = 4.0,
+) -> float:
+    """Cruise speed, lowered so that the sharpest curvature within the preview stays under
+    ``max_lateral_accel``."""
+    horizon = max(30.0, preview_time * speed)
+    kappa = 0.0
+    for i in range(9):
+        kappa = max(kappa, abs(track.at(distance + horizon * i / 8).curvature))
+    if kappa < 1e-6:
+        return cruise_speed
+    return min(cruise_speed, math.sqrt(max_lateral_accel / kappa))
+
+
+def follow_lane(
+    track: Track,
+    state: FollowerState,
+    lane: int = 0,
+    cruise_speed: float = 25.0,
+    params: VehicleParams | None = None,
+    max_lateral_accel: float = 5.0,
+    speed_gain: float = 0.3,
+) -> VehicleControls:
+    """Controls for one frame: follow ``lane`` at up to ``cruise_speed`` m/s in Drive."""
+    params = params or VehicleParams()
+    steer = pure_pursuit_steering(track, state, lane, params)
+    target = target_speed_ahead(track, state.distance, state.speed, cruise_speed, max_lateral_accel)
+    # Feed-forward of 0.2 roughly holds highway speed; the proportional term does the rest.
+    u = 0.2 + speed_gain * (target - state.speed)
+    throttle = min(max(u, 0.0), 1.0)
+    brake = min(max(-0.5 * u, 0.0), 1.0)
+    return VehicleControls(steering_wheel_angle=steer, throttle=throttle, brake=brake, gear_selector="D")
