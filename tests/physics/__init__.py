@@ -1,0 +1,1 @@
+"""Tests of the physics service core (track, vehicle, PhysicsCore), no bus."""
