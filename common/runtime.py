@@ -1,0 +1,398 @@
+"""The service runtime: a pure core inside a thin shell.
+
+A service's logic is a :class:`Core`: it says which topics it reads (:meth:`Core.inputs`) and
+writes, and :meth:`Core.step` turns an :class:`Inbox` and a time into messages to publish. It
+never touches Zenoh or the system clock, so tests, benchmarks and lockstep replay call
+``step()`` directly with a :class:`~drivesim.common.clock.ManualClock`.
+
+The :class:`ServiceShell` runs a core on the bus: it delivers subscriptions into the inbox,
+wakes the core at its deadlines or when a trigger input arrives, publishes what ``step()``
+returns, and serves the instance's liveliness token, ``status`` and ``control`` queryables
+(``params.get`` / ``params.set`` plus the core's own operations, applied between steps so a
+change lands at a frame boundary). Every accepted parameter change is published on the
+recorded ``params`` key.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+from drivesim.common.bus import Bus, Counters, Publisher, Received, Subscriber, Waker
+from drivesim.common.clock import Clock
+from drivesim.common.config import ConfigError, Params
+from drivesim.common.messages import (
+    ControlReply,
+    ControlRequest,
+    Lifecycle,
+    Message,
+    ParamChange,
+    Status,
+    build_schema_hash,
+)
+from drivesim.common.topics import check_name
+from drivesim.common.version import VERSION
+
+log = logging.getLogger("drivesim.runtime")
+
+
+class ControlError(Exception):
+    """A control operation refused, with the reason the caller sees."""
+
+
+@dataclass(frozen=True)
+class Input:
+    """One subscription of a core.
+
+    ``latest``: only the newest message matters (state, setpoints); ``queue``: every message, in
+    order (events, answers). ``trigger``: its arrival wakes the core at once (otherwise the core
+    runs on its own deadlines and reads the newest value when it does).
+    """
+
+    topic: str
+    mode: Literal["latest", "queue"] = "latest"
+    trigger: bool = False
+    values: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Output:
+    topic: str
+    values: dict[str, str] = field(default_factory=dict)
+
+
+class Inbox:
+    """What a core sees of its inputs at one step."""
+
+    def __init__(self) -> None:
+        self._latest: dict[str, Received[Any]] = {}
+        self._fresh: dict[str, Received[Any]] = {}
+        self._queued: dict[str, list[Received[Any]]] = {}
+
+    # Filled by the shell (or a test / replay) before each step.
+    def put_latest(self, name: str, item: Received[Any]) -> None:
+        self._latest[name] = item
+        self._fresh[name] = item
+
+    def put_queued(self, name: str, items: list[Received[Any]]) -> None:
+        self._queued.setdefault(name, []).extend(items)
+        if items:
+            self._latest[name] = items[-1]
+
+    def fresh(self, name: str) -> Received[Any] | None:
+        """The newest message if it arrived since the previous step."""
+        return self._fresh.get(name)
+
+    def latest(self, name: str) -> Received[Any] | None:
+        """The newest message ever received on that input (None before the first)."""
+        return self._latest.get(name)
+
+    def queued(self, name: str) -> list[Received[Any]]:
+        return self._queued.get(name, [])
+
+    def clear_step(self) -> None:
+        """Forget what was fresh or queued; called by the shell after each step."""
+        self._fresh.clear()
+        self._queued.clear()
+
+
+class Core:
+    """Base of every service's logic. Subclasses set ``service`` and ``params_type``."""
+
+    service: ClassVar[str] = ""
+    params_type: ClassVar[type[Params]] = Params
+
+    def __init__(self, params: Params, instance: str = "main") -> None:
+        self.params = params
+        self.instance = instance
+        self.counters = Counters()
+        self.last_error = ""
+
+    def inputs(self) -> dict[str, Input]:
+        return {}
+
+    def outputs(self) -> dict[str, Output]:
+        return {}
+
+    def start(self, now_ns: int) -> list[tuple[str, Message]]:
+        """Called once in the shell's thread before the first step."""
+        return []
+
+    def next_wakeup_ns(self, now_ns: int) -> int | None:
+        """When the core wants to run next without any trigger input (None: only on triggers)."""
+        return None
+
+    def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
+        """Advance to ``now_ns`` and return (output name, message) pairs to publish."""
+        return []
+
+    def params_changed(self, changed: dict[str, Any]) -> None:
+        """Apply parameters already validated and stored in ``self.params``."""
+
+    def control(self, op: str, args: dict[str, Any], now_ns: int) -> dict[str, Any]:
+        """Service-specific control operations; raise :class:`ControlError` to refuse."""
+        raise ControlError(f"unknown operation {op!r}")
+
+    def stop(self, now_ns: int) -> list[tuple[str, Message]]:
+        """Called once when the shell stops; last messages to publish."""
+        return []
+
+    def status_detail(self) -> dict[str, Any]:
+        return {}
+
+
+# ------------------------------------------------------------------ the shell
+
+
+@dataclass
+class _Pending:
+    request: ControlRequest
+    future: Future[ControlReply]
+
+
+class ServiceShell:
+    """Runs one core on the bus until :meth:`request_stop`."""
+
+    STEP_ERRORS_BEFORE_EXIT = 50  # consecutive failures: the core is broken, let the launcher restart it
+
+    def __init__(self, core: Core, bus: Bus, clock: Clock) -> None:
+        self.core = core
+        self.bus = bus
+        self.clock = clock
+        self.service = check_name(core.service, "service")
+        self.instance = check_name(core.instance, "instance")
+        self.lifecycle = Lifecycle.STARTING
+        self.started_ns = clock.now_ns()
+        self.counters = Counters()
+        self.last_error = ""
+        self.waker = Waker()
+        self.inbox = Inbox()
+        self._stop = threading.Event()
+        self._pending: list[_Pending] = []
+        self._pending_lock = threading.Lock()
+        self._subs: dict[str, Subscriber[Any]] = {}
+        self._pubs: dict[str, Publisher[Any]] = {}
+        self._has_triggers = False
+        self._consecutive_errors = 0
+
+    # -- setup ---------------------------------------------------------
+
+    def _declare(self) -> None:
+        for name, spec in self.core.inputs().items():
+            self._subs[name] = self.bus.subscriber(
+                spec.topic, spec.mode, waker=self.waker if spec.trigger else None, **spec.values
+            )
+            self._has_triggers |= spec.trigger
+        for name, out in self.core.outputs().items():
+            self._pubs[name] = self.bus.publisher(out.topic, **out.values)
+        self._params_pub = self.bus.publisher("params", service=self.service, instance=self.instance)
+        self.bus.queryable("status", self._on_status, service=self.service, instance=self.instance)
+        self.bus.queryable("control", self._on_control, service=self.service, instance=self.instance)
+        self.bus.declare_alive(self.service, self.instance)
+
+    # -- queryables (Zenoh threads) -------------------------------------
+
+    def _on_status(self, _request: Message | None, _params: str) -> Status:
+        return self.status()
+
+    def status(self) -> Status:
+        now = self.clock.now_ns()
+        rates = {f"in:{n}": s.rate.rate_hz(now) for n, s in self._subs.items()}
+        rates.update({f"out:{n}": p.rate.rate_hz(now) for n, p in self._pubs.items()})
+        counters = self.bus.counters.snapshot()
+        counters.update(self.counters.snapshot())
+        counters.update(self.core.counters.snapshot())
+        for n, s in self._subs.items():
+            counters[f"in:{n}:received"] = s.received
+            counters[f"in:{n}:rejected"] = s.rejected
+        for n, p in self._pubs.items():
+            counters[f"out:{n}:sent"] = p.seq
+        return Status(
+            service=self.service,
+            instance=self.instance,
+            version=VERSION,
+            schema_hash=build_schema_hash(),
+            lifecycle=self.lifecycle,
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            uptime_s=(now - self.started_ns) / 1e9,
+            rates_hz=rates,
+            counters=counters,
+            last_error=self.core.last_error or self.last_error,
+            detail=self.core.status_detail(),
+        )
+
+    def _on_control(self, request: Message | None, _params: str) -> ControlReply:
+        if not isinstance(request, ControlRequest):
+            return ControlReply(ok=False, error="a control query needs a ControlRequest payload")
+        pending = _Pending(request, Future())
+        with self._pending_lock:
+            self._pending.append(pending)
+        self.waker.poke()
+        try:
+            return pending.future.result(timeout=2.0)
+        except FutureTimeout:
+            return ControlReply(ok=False, error="the service did not answer within 2 s")
+
+    # -- loop thread -----------------------------------------------------
+
+    def _handle(self, request: ControlRequest, now_ns: int) -> ControlReply:
+        op, args = request.op, request.args
+        try:
+            if op == "params.get":
+                return ControlReply(ok=True, result=self.core.params.as_dict())
+            if op == "params.set":
+                changed = self.core.params.update(args, where=f"{self.service}")
+                if changed:
+                    self.core.params_changed(changed)
+                    self.publish_params(changed, request.origin or "bus")
+                return ControlReply(ok=True, result={"changed": changed})
+            return ControlReply(ok=True, result=self.core.control(op, args, now_ns))
+        except (ControlError, ConfigError) as exc:
+            self.counters.add("control_refused")
+            return ControlReply(ok=False, error=str(exc))
+        except Exception as exc:
+            log.exception("control %s failed", op)
+            self.last_error = f"control {op}: {type(exc).__name__}: {exc}"
+            return ControlReply(ok=False, error=self.last_error)
+
+    def publish_params(self, changed: dict[str, Any], source: str) -> None:
+        self._params_pub.put(
+            ParamChange(
+                service=self.service,
+                instance=self.instance,
+                changed=changed,
+                params=self.core.params.as_dict(),
+                source=source,
+            )
+        )
+
+    def _publish(self, outputs: list[tuple[str, Message]]) -> None:
+        for name, msg in outputs:
+            self._pubs[name].put(msg)
+
+    def _fill_inbox(self) -> None:
+        for name, sub in self._subs.items():
+            if sub.mode == "latest":
+                item = sub.take_latest()
+                if item is not None:
+                    self.inbox.put_latest(name, item)
+            else:
+                items = sub.drain()
+                if items:
+                    self.inbox.put_queued(name, items)
+
+    def _run_controls(self, now_ns: int) -> None:
+        with self._pending_lock:
+            pending, self._pending = self._pending, []
+        for p in pending:
+            p.future.set_result(self._handle(p.request, now_ns))
+
+    def request_stop(self) -> None:
+        self._stop.set()
+        self.waker.poke()
+
+    def run(self, ready: Callable[[], None] | None = None) -> int:
+        """Run until asked to stop; returns a process exit code."""
+        self._declare()
+        self.publish_params(self.core.params.as_dict(), "config")
+        self._publish(self.core.start(self.clock.now_ns()))
+        self.lifecycle = Lifecycle.RUNNING
+        log.info("%s/%s running on rig %s", self.service, self.instance, self.bus.rig)
+        if ready:
+            ready()
+        code = 0
+        seen = self.waker.version
+        while not self._stop.is_set():
+            now = self.clock.now_ns()
+            wake = self.core.next_wakeup_ns(now)
+            timeout_ns = 100_000_000 if wake is None else min(max(wake - now, 0), 100_000_000)
+            if self._has_triggers or self._pending:
+                seen = self.waker.wait(seen, timeout_ns / 1e9) if timeout_ns > 0 else self.waker.version
+            elif timeout_ns > 0:
+                self.clock.sleep_until(now + timeout_ns)
+            if self._stop.is_set():
+                break
+            now = self.clock.now_ns()
+            self._run_controls(now)
+            if wake is not None and now < wake and not self._has_triggers:
+                continue  # woken early (stop or control); the deadline has not come
+            self._fill_inbox()
+            try:
+                outputs = self.core.step(now, self.inbox)
+                self._consecutive_errors = 0
+            except Exception as exc:
+                self._consecutive_errors += 1
+                self.counters.add("step_errors")
+                self.last_error = f"step: {type(exc).__name__}: {exc}"
+                log.exception("%s step failed", self.service)
+                if self._consecutive_errors >= self.STEP_ERRORS_BEFORE_EXIT:
+                    log.error("%s: %d step failures in a row; exiting", self.service, self._consecutive_errors)
+                    code = 70
+                    break
+                outputs = []
+            finally:
+                self.inbox.clear_step()
+            self._publish(outputs)
+        self.lifecycle = Lifecycle.STOPPING
+        try:
+            self._publish(self.core.stop(self.clock.now_ns()))
+        except Exception:
+            log.exception("%s stop failed", self.service)
+        self._run_controls(self.clock.now_ns())
+        return code
+
+
+def install_stop_signals(shell_stop: Callable[[], None]) -> None:
+    """SIGINT and SIGTERM ask for an orderly stop (the launcher sends SIGTERM)."""
+
+    def handler(signum: int, _frame: object) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        shell_stop()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float, interval_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it holds or the deadline passes (tools and tests)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(interval_s)
+
+
+# ------------------------------------------------------------------ process entry points
+
+
+def build_core(core_cls: type[Core], cfg: Any, instance: str, extra: dict[str, Any] | None = None) -> Core:
+    """Validate the service's table of the rig file (plus ``extra`` overrides) and build the core.
+
+    ``cfg`` is a :class:`~drivesim.common.config.RigConfig`; errors name its file and line.
+    """
+    table = cfg.service_table(core_cls.service)
+    table.update(extra or {})
+    try:
+        params = core_cls.params_type.from_mapping(table, where=f"services.{core_cls.service}")
+    except ConfigError as exc:
+        raise cfg.error(exc) from None
+    return core_cls(params, check_name(instance, "instance"))
+
+
+def run_core(core: Core, bus: Bus, clock: Clock) -> int:
+    """Run a core on an open bus in this process until SIGINT/SIGTERM; returns the exit code."""
+    shell = ServiceShell(core, bus, clock)
+    install_stop_signals(shell.request_stop)
+    return shell.run()

@@ -1,0 +1,198 @@
+"""The topic registry: every Zenoh key drivesim uses, in one table.
+
+Keys are relative to the rig prefix ``drivesim/<rig>/``. A key may hold ``{service}`` and
+``{instance}`` placeholders. Code (publishers, subscribers, queryables), the recorder, the
+access-control generator, the docs and the tests all read this table; nothing else names a key.
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+from dataclasses import dataclass
+
+from drivesim.common.messages import (
+    ControlReply,
+    ControlRequest,
+    Controls,
+    Message,
+    ParamChange,
+    PhysicsEvent,
+    PlatformCommand,
+    PlatformEvent,
+    PlatformState,
+    Status,
+    VehicleState,
+    WheelFeedback,
+)
+
+ROOT = "drivesim"
+DEFAULT_RIG = "default"
+_NAME_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+class Kind(enum.Enum):
+    PUB = "pub"  # put/subscribe
+    QUERY = "query"  # a queryable answering requests
+    LIVELINESS = "liveliness"  # liveliness tokens
+
+
+class Priority(enum.Enum):
+    # Names match zenoh.Priority; kept here so the registry does not import zenoh.
+    REAL_TIME = "REAL_TIME"
+    INTERACTIVE_HIGH = "INTERACTIVE_HIGH"
+    INTERACTIVE_LOW = "INTERACTIVE_LOW"
+    DATA_HIGH = "DATA_HIGH"
+    DATA = "DATA"
+    DATA_LOW = "DATA_LOW"
+    BACKGROUND = "BACKGROUND"
+
+
+class Congestion(enum.Enum):
+    DROP = "DROP"  # freshness matters more than completeness
+    BLOCK = "BLOCK"  # must not be lost (recorded streams)
+
+
+@dataclass(frozen=True)
+class Qos:
+    priority: Priority = Priority.DATA
+    congestion: Congestion = Congestion.BLOCK
+    express: bool = False
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str  # short handle used in code, e.g. "vehicle_state"
+    key: str  # relative key template, e.g. "cueing/{instance}/command"
+    msg_type: type[Message] | None  # payload type; for a queryable, the reply type; None for liveliness
+    kind: Kind
+    rate_hz: float | None  # expected rate; None = on change / on demand
+    qos: Qos
+    recorded: bool
+    publishers: tuple[str, ...]  # services that put on it (or serve it, for queryables)
+    subscribers: tuple[str, ...]  # services that read it (or query it); "*" = anyone
+    doc: str
+    request_type: type[Message] | None = None  # for queryables: the request payload
+
+    @property
+    def placeholders(self) -> tuple[str, ...]:
+        return tuple(re.findall(r"{(\w+)}", self.key))
+
+    def key_for(self, rig: str, **values: str) -> str:
+        """The absolute key for concrete placeholder values."""
+        check_name(rig, "rig")
+        missing = [p for p in self.placeholders if p not in values]
+        if missing:
+            raise ValueError(f"topic {self.name} needs {', '.join(missing)}")
+        for k, v in values.items():
+            check_name(v, k)
+        return f"{ROOT}/{rig}/" + self.key.format(**values)
+
+    def pattern(self, rig: str, **values: str) -> str:
+        """A key expression matching every instance (unset placeholders become '*')."""
+        filled = {p: values.get(p, "*") for p in self.placeholders}
+        return f"{ROOT}/{rig}/" + self.key.format(**filled)
+
+    def match(self, rig: str, key: str) -> dict[str, str] | None:
+        """If ``key`` is an instance of this topic, its placeholder values; else None."""
+        prefix = f"{ROOT}/{rig}/"
+        if not key.startswith(prefix):
+            return None
+        regex = "^" + re.sub(r"\\{(\w+)\\}", r"(?P<\1>[^/]+)", re.escape(self.key)) + "$"
+        m = re.match(regex, key[len(prefix) :])
+        return m.groupdict() if m else None
+
+
+def check_name(value: str, what: str) -> str:
+    """Rig, service and instance names are one key chunk: letters, digits, '-' and '_'."""
+    if not isinstance(value, str) or not _NAME_RE.match(value):
+        raise ValueError(f"{what} name {value!r} must be letters, digits, '-' or '_'")
+    return value
+
+
+def rig_prefix(rig: str) -> str:
+    return f"{ROOT}/{check_name(rig, 'rig')}"
+
+
+_FRAME = Qos(Priority.INTERACTIVE_LOW, Congestion.BLOCK, express=True)
+_SETPOINT = Qos(Priority.REAL_TIME, Congestion.DROP, express=True)
+_INPUT = Qos(Priority.INTERACTIVE_HIGH, Congestion.BLOCK, express=True)
+_RECORD = Qos(Priority.DATA, Congestion.BLOCK, express=False)
+_STATE = Qos(Priority.DATA_HIGH, Congestion.BLOCK, express=True)
+_QUERY = Qos(Priority.DATA, Congestion.BLOCK, express=False)
+
+TOPICS: tuple[Topic, ...] = (
+    Topic(
+        "controls", "input/controls", Controls, Kind.PUB, 90.0, _INPUT, True,
+        ("input",), ("physics",),
+        "Driver controls, raw and filtered; latest value wins.",
+    ),
+    Topic(
+        "wheel_feedback", "input/feedback", WheelFeedback, Kind.PUB, 30.0, _STATE, True,
+        ("input",), ("input",),
+        "Vibration requested from the wheel (frequency and magnitude from speed).",
+    ),
+    Topic(
+        "vehicle_state", "physics/state", VehicleState, Kind.PUB, 90.0, _FRAME, True,
+        ("physics",), ("cueing", "platform", "input", "experiment", "viewer"),
+        "Vehicle state, one per physics frame: the frame clock of the simulator.",
+    ),
+    Topic(
+        "physics_events", "physics/events", PhysicsEvent, Kind.PUB, None, _RECORD, True,
+        ("physics",), ("experiment", "viewer"),
+        "Lap completed, crash, reset, hold and release.",
+    ),
+    Topic(
+        "platform_command", "cueing/{instance}/command", PlatformCommand, Kind.PUB, 90.0, _SETPOINT, True,
+        ("cueing",), ("platform",),
+        "Platform pose command from one cueing instance, one per physics frame.",
+    ),
+    Topic(
+        "platform_state", "platform/state", PlatformState, Kind.PUB, 90.0, _STATE, True,
+        ("platform",), ("cueing", "experiment", "viewer"),
+        "Commanded, limited and delivered pose, motor targets and feedback, mode, faults.",
+    ),
+    Topic(
+        "platform_events", "platform/events", PlatformEvent, Kind.PUB, None, _RECORD, True,
+        ("platform",), ("experiment", "viewer"),
+        "Platform mode transitions with reason codes, and faults.",
+    ),
+    Topic(
+        "params", "params/{service}/{instance}", ParamChange, Kind.PUB, None, _RECORD, True,
+        ("*",), ("recorder",),
+        "Every accepted parameter change of a service instance.",
+    ),
+    Topic(
+        "status", "status/{service}/{instance}", Status, Kind.QUERY, None, _QUERY, False,
+        ("*",), ("*",),
+        "Queryable: a service instance's status (version, uptime, rates, counters, last error).",
+    ),
+    Topic(
+        "control", "control/{service}/{instance}", ControlReply, Kind.QUERY, None, _QUERY, False,
+        ("*",), ("experiment", "operator"),
+        "Queryable: control operations (params.get, params.set, and per-service operations).",
+        request_type=ControlRequest,
+    ),
+    Topic(
+        "alive", "alive/{service}/{instance}", None, Kind.LIVELINESS, None, _QUERY, False,
+        ("*",), ("*",),
+        "Liveliness token of each running service instance.",
+    ),
+)  # fmt: skip
+
+BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
+
+
+def topic(name: str) -> Topic:
+    try:
+        return BY_NAME[name]
+    except KeyError:
+        raise KeyError(f"no topic named {name!r}; known: {', '.join(BY_NAME)}") from None
+
+
+def find(rig: str, key: str) -> Topic | None:
+    """The registry entry a concrete key belongs to, if any."""
+    for t in TOPICS:
+        if t.match(rig, key) is not None:
+            return t
+    return None

@@ -1,0 +1,290 @@
+"""`drivesim up`: start the rig's router and every service of a profile, and keep them up.
+
+A profile is data (``deploy/profiles/NAME.toml``): which services run, as which instance, on
+which host, with what restart policy. The launcher starts the router first (so a crashing
+service never takes the bus down), then each service as its own child process. A child that
+dies is restarted with exponential backoff; Ctrl-C or SIGTERM stops the services, then the
+router, and nothing is left running (children also get SIGTERM if the launcher itself dies).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from drivesim.common.config import ConfigError, RigConfig, locate_key
+from drivesim.common.topics import check_name
+
+log = logging.getLogger("drivesim.launcher")
+
+RESTART_POLICIES = ("always", "on-failure", "never")
+STOP_GRACE_S = 1.5  # then SIGKILL: every child is gone within 2 s of Ctrl-C
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    service: str
+    instance: str = "main"
+    host: str = "local"
+    restart: str = "always"
+    args: tuple[str, ...] = ()
+    core: str = ""  # module:Class of a lab's own core; default: the registered service
+
+    @property
+    def target(self) -> str:
+        return self.core or self.service
+
+    @property
+    def name(self) -> str:
+        return f"{self.service}/{self.instance}"
+
+
+@dataclass
+class Profile:
+    name: str
+    description: str = ""
+    router_host: str = "local"
+    processes: list[ProcessSpec] = field(default_factory=list)
+    source: str = ""
+
+    def hosts(self) -> list[str]:
+        return sorted({self.router_host, *(p.host for p in self.processes)})
+
+
+def profile_names() -> list[str]:
+    folder = resources.files("drivesim.deploy").joinpath("profiles")
+    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_profile(name_or_path: str) -> Profile:
+    """A profile by name (shipped in deploy/profiles) or by path to a TOML file."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError(f"cannot read profile: {exc.strerror}", "", str(path)) from None
+        source = str(path)
+    else:
+        res = resources.files("drivesim.deploy").joinpath("profiles", f"{name_or_path}.toml")
+        if not res.is_file():
+            raise ConfigError(f"no profile named {name_or_path!r}; shipped: {', '.join(profile_names())}")
+        text, source = res.read_text(), f"deploy/profiles/{name_or_path}.toml"
+    return parse_profile(text, source)
+
+
+def parse_profile(text: str, source: str) -> Profile:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML: {exc}", "", source) from None
+
+    def fail(reason: str, key: str) -> ConfigError:
+        return ConfigError(reason, key, source, locate_key(text, key))
+
+    known = {"name", "description", "router_host", "process"}
+    for key in data:
+        if key not in known:
+            raise fail(f"unknown key; known: {', '.join(sorted(known))}", key)
+    prof = Profile(
+        name=str(data.get("name", Path(source).stem)),
+        description=str(data.get("description", "")),
+        router_host=str(data.get("router_host", "local")),
+        source=source,
+    )
+    seen = set()
+    for i, entry in enumerate(data.get("process", [])):
+        where = f"process[{i}]"
+        if not isinstance(entry, dict) or "service" not in entry:
+            raise fail("each [[process]] needs a service", "process")
+        extra = set(entry) - {"service", "instance", "host", "restart", "args", "core"}
+        if extra:
+            raise fail(f"unknown keys {sorted(extra)}", f"process.{sorted(extra)[0]}")
+        try:
+            spec = ProcessSpec(
+                service=check_name(entry["service"], "service"),
+                instance=check_name(entry.get("instance", "main"), "instance"),
+                host=check_name(entry.get("host", "local"), "host"),
+                restart=entry.get("restart", "always"),
+                args=tuple(str(a) for a in entry.get("args", [])),
+                core=str(entry.get("core", "")),
+            )
+        except ValueError as exc:
+            raise fail(str(exc), where) from None
+        if spec.restart not in RESTART_POLICIES:
+            raise fail(f"restart must be one of {RESTART_POLICIES}", "process.restart")
+        if spec.name in seen:
+            raise fail(f"{spec.name} is listed twice", where)
+        seen.add(spec.name)
+        prof.processes.append(spec)
+    return prof
+
+
+def _die_with_parent() -> None:
+    # Runs in the child between fork and exec: ask the kernel for SIGTERM when the launcher dies.
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    spec: ProcessSpec | None  # None: the router
+    argv: list[str]
+    proc: subprocess.Popen[bytes] | None = None
+    started: float = 0.0
+    restarts: int = 0
+    backoff_s: float = 0.5
+    next_start: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return self.spec.name if self.spec else "router"
+
+
+def wait_for_tcp(endpoint: str, timeout_s: float) -> bool:
+    """Wait until a tcp/HOST:PORT endpoint accepts connections."""
+    if not endpoint.startswith("tcp/"):
+        time.sleep(0.5)
+        return True
+    host, _, port = endpoint[4:].rpartition(":")
+    host = host.strip("[]")
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+class Launcher:
+    def __init__(
+        self,
+        profile: Profile,
+        cfg: RigConfig,
+        config_path: str | None,
+        host: str = "local",
+    ) -> None:
+        self.profile = profile
+        self.cfg = cfg
+        self.host = host
+        self._stopping = False
+        common = ["--rig", cfg.rig, "--router", cfg.zenoh.router]
+        if config_path:
+            common += ["--config", str(config_path)]
+        py = [sys.executable, "-m", "drivesim.services.cli"]
+        self.children: list[Child] = []
+        if profile.router_host == host:
+            self.children.append(Child(None, [*py, "router", *common]))
+        for spec in profile.processes:
+            if spec.host == host:
+                argv = [*py, "run", spec.target, "--instance", spec.instance, *common, *spec.args]
+                self.children.append(Child(spec, argv))
+        if not self.children:
+            raise ConfigError(
+                f"profile {profile.name} runs nothing on host {host!r}; its hosts: {', '.join(profile.hosts())}"
+            )
+
+    def _start(self, child: Child) -> None:
+        child.proc = subprocess.Popen(child.argv, start_new_session=True, preexec_fn=_die_with_parent)
+        child.started = time.monotonic()
+        log.info("started %s (pid %d)", child.name, child.proc.pid)
+
+    def request_stop(self) -> None:
+        self._stopping = True
+
+    def run(self) -> int:
+        def on_signal(signum: int, _frame: object) -> None:
+            log.info("%s: stopping every process", signal.Signals(signum).name)
+            self.request_stop()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        try:
+            for child in self.children:
+                if self._stopping:
+                    break
+                self._start(child)
+                if child.spec is None and not wait_for_tcp(self.cfg.zenoh.router, 10.0):
+                    log.error("the router did not come up on %s", self.cfg.zenoh.router)
+                    self._stopping = True
+            names = ", ".join(c.name for c in self.children)
+            log.info("rig %s up on %s: %s (Ctrl-C stops all)", self.cfg.rig, self.cfg.zenoh.router, names)
+            while not self._stopping:
+                self._supervise()
+                time.sleep(0.1)
+        finally:
+            self._stop_all()
+        return 0
+
+    def _supervise(self) -> None:
+        now = time.monotonic()
+        for child in self.children:
+            if child.proc is None:
+                if now >= child.next_start:
+                    self._start(child)
+                continue
+            code = child.proc.poll()
+            if code is None:
+                continue
+            policy = child.spec.restart if child.spec else "always"
+            ran = now - child.started
+            child.proc = None
+            if policy == "never" or (policy == "on-failure" and code == 0):
+                log.warning("%s exited with code %s; not restarting (restart=%s)", child.name, code, policy)
+                child.next_start = float("inf")
+                continue
+            if ran > 30.0:
+                child.backoff_s = 0.5  # it had been healthy: start again quickly
+            child.restarts += 1
+            child.next_start = now + child.backoff_s
+            log.warning(
+                "%s exited with code %s after %.1f s; restart %d in %.1f s",
+                child.name, code, ran, child.restarts, child.backoff_s,
+            )  # fmt: skip
+            child.backoff_s = min(child.backoff_s * 2, 10.0)
+
+    def _stop_all(self) -> None:
+        # Services first (the platform parks on SIGTERM), the router last.
+        order = [c for c in self.children if c.spec is not None] + [c for c in self.children if c.spec is None]
+        live = [c for c in order if c.proc is not None and c.proc.poll() is None]
+        for child in live:
+            if child.spec is not None:
+                child.proc.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+        deadline = time.monotonic() + STOP_GRACE_S * 0.7
+        for child in live:
+            if child.spec is not None:
+                _wait(child, deadline)
+        for child in live:
+            if child.spec is None and child.proc is not None and child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_S * 0.3
+        for child in live:
+            _wait(child, deadline)
+        for child in live:
+            if child.proc is not None and child.proc.poll() is None:
+                log.warning("%s did not stop in time; killing it", child.name)
+                child.proc.kill()
+                child.proc.wait()
+        log.info("all processes stopped")
+
+
+def _wait(child: Child, deadline: float) -> None:
+    if child.proc is None:
+        return
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        child.proc.wait(timeout=max(0.0, deadline - time.monotonic()))

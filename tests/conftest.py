@@ -1,0 +1,112 @@
+"""Shared fixtures: a real Zenoh router in its own process on a free port, and helpers to start
+and reap drivesim processes. Every test gets its own rig name and port, so tests run beside a
+live stack and in parallel without colliding."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from drivesim.common.bus import Bus
+from drivesim.common.config import RigConfig
+from drivesim.services.launcher import wait_for_tcp
+
+REPO = Path(__file__).resolve().parent.parent
+SUPPORT = REPO / "tests" / "support"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(SUPPORT), env.get("PYTHONPATH", "")]))
+    env.setdefault("DRIVESIM_LOG", "INFO")
+    env.update(extra)
+    return env
+
+
+@dataclass
+class Rig:
+    """A rig for one test: name, router endpoint, and the processes the test started."""
+
+    name: str
+    router: str
+    procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
+
+    @property
+    def cfg(self) -> RigConfig:
+        return RigConfig().with_overrides(rig=self.name, router=self.router)
+
+    @property
+    def args(self) -> list[str]:
+        return ["--rig", self.name, "--router", self.router]
+
+    def drivesim(self, *args: str, **popen: object) -> subprocess.Popen[bytes]:
+        """Start `drivesim ARGS --rig ... --router ...` as a child process we own."""
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "drivesim.services.cli", *args, *self.args],
+            env=child_env(),
+            **popen,  # type: ignore[call-overload]
+        )
+        self.procs.append(proc)
+        return proc
+
+    def run_cli(self, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "drivesim.services.cli", *args, *self.args],
+            env=child_env(),
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
+
+    def client(self) -> Bus:
+        return Bus.open(self.cfg, "client")
+
+    def stop_all(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    """A rig with its router already running (as its own process, like `drivesim up` does)."""
+    r = Rig(name=f"t{uuid.uuid4().hex[:10]}", router=f"tcp/127.0.0.1:{free_port()}")
+    r.drivesim("router")
+    if not wait_for_tcp(r.router, 15.0):
+        r.stop_all()
+        pytest.fail("the router did not start")
+    try:
+        yield r
+    finally:
+        r.stop_all()
+
+
+@pytest.fixture
+def bare_rig() -> Iterator[Rig]:
+    """A rig name and free port with nothing started (for tests of `drivesim up`)."""
+    r = Rig(name=f"t{uuid.uuid4().hex[:10]}", router=f"tcp/127.0.0.1:{free_port()}")
+    try:
+        yield r
+    finally:
+        r.stop_all()

@@ -1,0 +1,123 @@
+"""Rig files: defaults, validation, and errors that name the line and the key."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from drivesim.common.config import DEFAULT_ROUTER, ConfigError, Params, load_rig, locate_key, param, parse_rig
+
+
+@dataclass
+class DemoParams(Params):
+    rate_hz: float = param(90.0, "frame rate", unit="Hz", min=30, max=1000, live=False)
+    lane: int = param(0, "lane", min=0, max=3)
+    mode: str = param("study", "algorithm", choices=("study", "classical"))
+    gains: list[float] = param([1.0, 2.0], "gains")
+
+    def check(self) -> None:
+        if self.mode == "classical" and self.lane == 3:
+            raise ConfigError("classical cannot drive lane 3 (a cross-field rule)", "lane")
+
+
+def test_defaults_are_the_embedded_single_machine_setup() -> None:
+    cfg = load_rig(None)
+    assert cfg.rig == "default" and cfg.profile == "embedded"
+    assert cfg.zenoh.router == DEFAULT_ROUTER == "tcp/127.0.0.1:7447"
+    assert cfg.zenoh.listen == ["tcp/127.0.0.1:0"]  # loopback only
+
+
+RIG = """\
+[rig]
+name = "lab2"
+
+[zenoh]
+router = "tcp/192.168.10.2:7447"
+mode = "client"
+
+[services.demo]
+lane = 2
+rate_hz = 5000
+"""
+
+
+def test_service_table_errors_name_file_line_and_key() -> None:
+    cfg = parse_rig(RIG, "lab.toml")
+    assert cfg.rig == "lab2" and cfg.zenoh.mode == "client"
+    with pytest.raises(ConfigError) as err:
+        DemoParams.from_mapping(cfg.service_table("demo"), where="services.demo")
+    located = cfg.error(err.value)
+    assert str(located) == "lab.toml:10: services.demo.rate_hz: 5000.0 is above the maximum 1000"
+
+
+@pytest.mark.parametrize(
+    ("text", "line", "words"),
+    [
+        ('[zenoh]\nmode = "router"\n', 2, "zenoh.mode: must be 'peer' or 'client'"),
+        ('[zenoh]\nrouter = "localhost"\n', 2, "not a Zenoh endpoint"),
+        ('\n[zenoh]\nlisten = ["tcp/127.0.0.1:0"]\nlease_ms = 5\n', 4, "zenoh.lease_ms"),
+        ('[rig]\nname = "a/b"\n', 2, "rig.name"),
+        ("[zenoh]\nrouterr = 1\n", 2, "unknown key"),
+        ("\n\nbogus = 1\n", 3, "bogus: unknown key"),
+        ("[zenoh\n", 1, "not valid TOML"),
+    ],
+)
+def test_rig_file_errors(text: str, line: int, words: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_rig(text, "r.toml")
+    assert err.value.line == line
+    assert words in str(err.value)
+    assert str(err.value).startswith(f"r.toml:{line}:")
+
+
+def test_params_validate_all_or_nothing() -> None:
+    p = DemoParams.from_mapping({"lane": 1})
+    with pytest.raises(ConfigError, match="not one of"):
+        p.update({"lane": 2, "mode": "fancy"})
+    assert p.lane == 1  # nothing applied
+    with pytest.raises(ConfigError, match="cross-field"):
+        p.update({"mode": "classical", "lane": 3})
+    assert (p.lane, p.mode) == (1, "study")
+    assert p.update({"lane": 3}) == {"lane": 3}
+    assert p.update({"lane": 3}) == {}  # unchanged values are not changes
+    with pytest.raises(ConfigError, match="only at start"):
+        p.update({"rate_hz": 100.0})
+    with pytest.raises(ConfigError, match="not finite"):
+        p.update({"gains": [1.0, float("nan")]})
+    with pytest.raises(ConfigError, match="expected an integer"):
+        p.update({"lane": True})
+
+
+def test_locate_key_follows_tables_and_dotted_keys() -> None:
+    text = '[a]\nx = 1\n[services.physics]\nrate_hz = 2\nvehicle.mass = 3\n[[process]]\nservice = "p"\n'
+    assert locate_key(text, "a.x") == 2
+    assert locate_key(text, "services.physics.rate_hz") == 4
+    assert locate_key(text, "services.physics.vehicle.mass") == 5
+    assert locate_key(text, "services.physics.missing") == 3  # the table, when the key is absent
+    assert locate_key(text, "nowhere.at.all") is None
+
+
+def test_config_show_prints_the_effective_config(tmp_path: Path) -> None:
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[rig]\nname = "bench"\n[zenoh]\nlease_ms = 2000\n')
+    out = subprocess.run(
+        [sys.executable, "-m", "drivesim.services.cli", "config", "show", "--config", str(rig)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert 'rig = "bench"' in out.stdout and "lease_ms = 2000" in out.stdout
+    assert str(rig) in out.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[rig]\nname = "ok"\n\n[zenoh]\nmode = "routr"\n')
+    out = subprocess.run(
+        [sys.executable, "-m", "drivesim.services.cli", "config", "show", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2
+    assert f"{bad}:5: zenoh.mode: must be 'peer' or 'client'" in out.stderr
