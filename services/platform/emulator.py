@@ -393,7 +393,7 @@ class Smc3Emulator:
                     "pwm_rev": t.pwm_rev,
                 }
                 fields.update(changes)
-                m.tuning = MotorTuning(**fields)  # type: ignore[arg-type]
+                m.tuning = MotorTuning(**fields)
                 m.target = self._clip(m, m.target)
                 return
 

@@ -455,6 +455,11 @@ class Ramp:
         d = [target[0] - p[0], target[1] - p[1], target[2] - p[2]]
         dist = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
         a_dt = accel_max * dt
+        if dist <= 1e-12 and self.speed <= a_dt:
+            # Arrived: settle exactly, so the limiter downstream sees a constant and comes to rest.
+            self.pos = [target[0], target[1], target[2]]
+            self.vel = [0.0, 0.0, 0.0]
+            return self.pose
         if dist > 0.0:
             # Largest speed from which discrete braking at accel_max still stops at the target.
             brake = a_dt * (math.sqrt(2.0 * dist / (a_dt * dt) + 0.25) - 0.5)

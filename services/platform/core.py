@@ -1,0 +1,622 @@
+"""PlatformCore: the actuator service's pure core — mode machine, watchdog, feedback monitoring.
+
+No bus, no clock, no port: the shell injects time (``now_ns``, monotonic nanoseconds), commands,
+operator requests and serial bytes, and writes the returned bytes to the port. The shell must call
+:meth:`PlatformCore.step` at ≥ 200 Hz even when no command arrives (the watchdog runs on ticks).
+
+Safety notes that no software can change:
+
+* **A real rig needs a hardwired emergency stop that cuts motor power.** :meth:`estop` here is a
+  software request (a controlled stop and hold), not an emergency stop.
+* **Stock SMC3 firmware holds its last target for 15 s at full power (then at quartered power) and
+  never parks by itself.** If this process dies, the seat stays where it was last sent. Only a
+  parking firmware fork or an independent watchdog relay on motor power closes that gap.
+
+Modes and transitions (every one recorded with a :class:`Reason`)::
+
+    SILENT --arm--> ARMING --1 s steady stream--> SOFT_START --caught up--> ACTIVE
+    ARMING --disarm / timeout--> SILENT
+    SOFT_START | ACTIVE --disarm (≤ 3°/s) | watchdog 100 ms (≤ 10°/s)--> PARKING --> PARKED
+    PARKED --arm--> ARMING
+    any --estop--> ESTOP;  any but ESTOP --fault--> FAULT;  ESTOP | FAULT --reset--> SILENT
+
+SILENT, ARMING and PARKED send no target frames (only read-back polls and the version query); the
+firmware holds whatever it had. SOFT_START starts from the measured position and closes in on the
+command stream at ≤ 3°/s. FAULT and ESTOP stop in a controlled way (the limiter's pipeline flushes
+to a hold), then go quiet. Faults and estop latch: reset, then arm again, and soft start again.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+
+from drivesim.services.platform import smc3
+from drivesim.services.platform.envelope import (
+    NS_PER_S,
+    CommandGate,
+    EnvelopeConfigError,
+    EnvelopeLimits,
+    MotionLimiter,
+    PoseCommand,
+    Ramp,
+    RejectReason,
+)
+from drivesim.services.platform.kinematics import (
+    KinematicsConfig,
+    Pose,
+    angle_to_count,
+    channel_targets,
+    counts_to_pose,
+    pose_to_counts,
+)
+
+
+class Mode(Enum):
+    SILENT = "silent"
+    ARMING = "arming"
+    SOFT_START = "soft_start"
+    ACTIVE = "active"
+    PARKING = "parking"
+    PARKED = "parked"
+    ESTOP = "estop"
+    FAULT = "fault"
+
+
+MOVING_MODES = frozenset({Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING})
+
+
+class Reason(Enum):
+    """Why a transition happened. Fixed set; there is no 'unknown'."""
+
+    BOOT = "boot"
+    ARM_REQUESTED = "arm_requested"
+    STREAM_STEADY = "stream_steady"
+    ARM_TIMEOUT = "arm_timeout"
+    OUTSIDE_ENVELOPE = "outside_envelope"
+    SOFT_START_DONE = "soft_start_done"
+    DISARM_REQUESTED = "disarm_requested"
+    WATCHDOG = "watchdog"
+    PARK_DONE = "park_done"
+    ESTOP = "estop"
+    RESET = "reset"
+    SERIAL_FAULT = "serial_fault"
+    FEEDBACK_LOST = "feedback_lost"
+    TRACKING_ERROR = "tracking_error"
+    TARGET_MISMATCH = "target_mismatch"
+    MOTOR_DISABLED = "motor_disabled"
+
+
+class FaultCode(Enum):
+    SERIAL = "serial"
+    FEEDBACK_LOST = "feedback_lost"
+    TRACKING_ERROR = "tracking_error"
+    TARGET_MISMATCH = "target_mismatch"
+    MOTOR_DISABLED = "motor_disabled"
+
+
+_FAULT_REASON = {
+    FaultCode.SERIAL: Reason.SERIAL_FAULT,
+    FaultCode.FEEDBACK_LOST: Reason.FEEDBACK_LOST,
+    FaultCode.TRACKING_ERROR: Reason.TRACKING_ERROR,
+    FaultCode.TARGET_MISMATCH: Reason.TARGET_MISMATCH,
+    FaultCode.MOTOR_DISABLED: Reason.MOTOR_DISABLED,
+}
+
+
+class Refusal(Enum):
+    """Why an operator request (arm, reset, disarm) was refused. Not a transition."""
+
+    FAULT_LATCHED = "fault_latched"
+    ALREADY_ARMED = "already_armed"
+    NOT_ARMED = "not_armed"
+    PARKING = "parking"
+    LINK_DOWN = "link_down"
+    NO_FEEDBACK = "no_feedback"
+    FIRMWARE_UNKNOWN = "firmware_unknown"
+    OUTSIDE_ENVELOPE = "outside_envelope"
+    MOVING = "moving"
+    NOTHING_TO_RESET = "nothing_to_reset"
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    time_ns: int
+    old: Mode | None  # None only for the boot record
+    new: Mode
+    reason: Reason
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class CoreConfig:
+    """Everything the core needs; validated at construction (refuse to start on bad config)."""
+
+    limits: EnvelopeLimits = field(default_factory=EnvelopeLimits)
+    kinematics: KinematicsConfig = field(default_factory=KinematicsConfig)
+    watchdog_timeout_s: float = 0.1
+    arm_stream_s: float = 1.0
+    arming_timeout_s: float = 10.0
+    soft_rate_deg_s: float = 3.0  # below tilt perception (Groen & Bles 2004)
+    soft_accel_deg_s2: float = 10.0
+    park_rate_deg_s: float = 3.0
+    park_accel_deg_s2: float = 10.0
+    watchdog_park_rate_deg_s: float = 10.0
+    watchdog_park_accel_deg_s2: float = 20.0
+    soft_start_done_deg: float = 0.1
+    park_pose_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_tolerance_deg: float = 0.5  # measured pose may sit this far outside the envelope
+    feedback_poll_period_s: float = 0.02
+    feedback_timeout_s: float = 0.25
+    tracking_error_deg: float = 4.0  # motor degrees between sent target and measured position
+    tracking_error_time_s: float = 0.3
+    target_mismatch_counts: int = 12  # firmware-reported target vs what we sent (8-bit read-back)
+    target_mismatch_time_s: float = 0.3
+    version_query_period_s: float = 0.5
+    expected_firmware_version: int | None = smc3.EXPECTED_VERSION  # None: do not check
+    clip_margin_counts: int = 20  # keep targets this far inside the firmware clip band
+    firmware_clip_min: int = 100
+
+    def __post_init__(self) -> None:
+        lim = self.limits
+        positives = (
+            "watchdog_timeout_s",
+            "arm_stream_s",
+            "arming_timeout_s",
+            "soft_start_done_deg",
+            "start_tolerance_deg",
+            "feedback_poll_period_s",
+            "feedback_timeout_s",
+            "tracking_error_deg",
+            "tracking_error_time_s",
+            "target_mismatch_time_s",
+            "version_query_period_s",
+        )
+        for name in positives:
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+                raise EnvelopeConfigError(f"{name} must be > 0, got {value!r}")
+        if self.watchdog_timeout_s > 0.2:
+            raise EnvelopeConfigError("watchdog_timeout_s above 0.2 s is too slow for a seated person")
+        for rate_name, accel_name in (
+            ("soft_rate_deg_s", "soft_accel_deg_s2"),
+            ("park_rate_deg_s", "park_accel_deg_s2"),
+            ("watchdog_park_rate_deg_s", "watchdog_park_accel_deg_s2"),
+        ):
+            rate, accel = getattr(self, rate_name), getattr(self, accel_name)
+            if not 0 < rate <= lim.rate_max_deg_s or not 0 < accel <= lim.accel_max_deg_s2:
+                raise EnvelopeConfigError(f"{rate_name}/{accel_name} must be > 0 and within the envelope")
+        if self.soft_rate_deg_s > 3.0 or self.park_rate_deg_s > 3.0:
+            raise EnvelopeConfigError("soft start and normal park must stay ≤ 3°/s (below perception)")
+        if self.watchdog_park_rate_deg_s > 10.0 or self.watchdog_park_accel_deg_s2 > 20.0:
+            raise EnvelopeConfigError("watchdog park must stay ≤ 10°/s and ≤ 20°/s²")
+        if self.feedback_timeout_s < 2 * self.feedback_poll_period_s:
+            raise EnvelopeConfigError("feedback_timeout_s must cover at least two poll periods")
+        # Every motor's full envelope travel must land inside the firmware clip band, with margin.
+        low = self.firmware_clip_min + self.clip_margin_counts
+        high = 1023 - low
+        for motor in self.kinematics.motors:
+            for sign in (-1.0, 1.0):
+                count = angle_to_count(sign * math.radians(lim.motor_angle_max_deg), motor)
+                if not low <= count <= high:
+                    raise EnvelopeConfigError(
+                        f"motor {motor.channel}: ±{lim.motor_angle_max_deg}° maps to count {count:.0f}, "
+                        f"outside the clip band with margin [{low}, {high}]"
+                    )
+        from drivesim.services.platform.envelope import EnvelopeRegion
+
+        park = Pose(*(math.radians(v) for v in self.park_pose_deg))
+        if not EnvelopeRegion(lim, self.kinematics.geometry).contains(park):
+            raise EnvelopeConfigError(f"park pose {self.park_pose_deg} is outside the envelope")
+
+
+@dataclass(frozen=True, slots=True)
+class PlatformState:
+    time_ns: int
+    mode: Mode
+    commanded_pose: Pose | None  # last accepted command (radians), before limiting
+    limited_pose: Pose | None  # last emitted pose (radians)
+    delivered_pose: Pose | None  # from filtered feedback through inverse kinematics
+    motor_targets: tuple[int, int, int] | None  # last sent counts (front_left, front_right, rear)
+    motor_feedback: tuple[float | None, float | None, float | None]  # filtered counts
+    motor_velocity: tuple[float | None, float | None, float | None]  # counts/s
+    firmware_targets: tuple[int | None, int | None, int | None]  # what the firmware says it holds
+    faults: tuple[FaultCode, ...]
+    rejected: dict[RejectReason, int]
+    last_reason: Reason
+    last_refusal: Refusal | None
+    frames_sent: int
+    link_ok: bool
+    firmware_version: int | None
+    bad_reply_frames: int
+
+
+@dataclass(frozen=True, slots=True)
+class CoreOutput:
+    serial: bytes | None  # write all of it in one call, or nothing
+    state: PlatformState
+    transitions: tuple[Transition, ...]  # since the previous step
+
+
+class _MotorFeedback:
+    """Constant-velocity Kalman filter on one motor's 8-bit read-back (counts)."""
+
+    __slots__ = ("firmware_target", "kf", "last_ns", "mismatch_since_ns", "track_since_ns")
+
+    def __init__(self) -> None:
+        self.kf: KalmanFilter | None = None
+        self.last_ns: int | None = None
+        self.firmware_target: int | None = None
+        self.track_since_ns: int | None = None
+        self.mismatch_since_ns: int | None = None
+
+    def update(self, now_ns: int, counts: float) -> None:
+        if self.kf is None or self.last_ns is None:
+            kf = KalmanFilter(dim_x=2, dim_z=1)
+            kf.x = np.array([[counts], [0.0]])
+            kf.P = np.diag([16.0, 1e4])
+            kf.H = np.array([[1.0, 0.0]])
+            kf.R = np.array([[2.0]])  # 4-count quantisation (var 4²/12) plus a little noise
+            self.kf = kf
+        else:
+            dt = min(1.0, max(1e-4, (now_ns - self.last_ns) / NS_PER_S))
+            kf = self.kf
+            kf.F = np.array([[1.0, dt], [0.0, 1.0]])
+            kf.Q = Q_discrete_white_noise(dim=2, dt=dt, var=1e8)
+            kf.predict()
+            kf.update(np.array([[counts]]))
+        self.last_ns = now_ns
+
+    @property
+    def position(self) -> float | None:
+        return None if self.kf is None else float(self.kf.x[0, 0])
+
+    @property
+    def velocity(self) -> float | None:
+        return None if self.kf is None else float(self.kf.x[1, 0])
+
+
+class PlatformCore:
+    """The actuator's logic. Inputs: :meth:`step`, operator requests, :meth:`feed_serial`."""
+
+    def __init__(self, config: CoreConfig | None = None, now_ns: int = 0) -> None:
+        self.config = config = config or CoreConfig()
+        lim = config.limits
+        self.limits = lim
+        self.kinematics = config.kinematics
+        self.gate = CommandGate(lim)
+        self.limiter = MotionLimiter(lim, config.kinematics.geometry)
+        self.region = self.limiter.region
+        self.ramp = Ramp()
+        self.parser = smc3.ReplyParser()
+        self._frame_ns = round(lim.frame_period_s * NS_PER_S)
+        self._watchdog_ns = round(config.watchdog_timeout_s * NS_PER_S)
+        self._arm_stream_ns = round(config.arm_stream_s * NS_PER_S)
+        self._park_pose = Pose(*(math.radians(v) for v in config.park_pose_deg))
+        self._deg = math.radians(1.0)
+        self.mode = Mode.SILENT
+        self.last_reason = Reason.BOOT
+        self.last_refusal: Refusal | None = None
+        self._transitions: list[Transition] = [Transition(now_ns, None, Mode.SILENT, Reason.BOOT)]
+        self.faults: list[FaultCode] = []
+        self._last_valid_ns: int | None = None
+        self._stream_start_ns: int | None = None
+        self._arm_ns = 0
+        self._target: Pose | None = None
+        self.commanded_pose: Pose | None = None
+        self._emitting = False
+        self._next_frame_ns = now_ns
+        self._park_fast = False
+        self.limited_pose: Pose | None = None
+        self.motor_targets: tuple[int, int, int] | None = None
+        self._sent_history: deque[tuple[int, tuple[int, int, int]]] = deque(maxlen=64)
+        self.frames_sent = 0
+        self.link_ok = True
+        self.firmware_version: int | None = None
+        self._feedback = [_MotorFeedback(), _MotorFeedback(), _MotorFeedback()]
+        self._next_poll_ns = now_ns
+        self._next_version_ns = now_ns
+        self._target_hold = self.limiter.stage1
+
+    # -- operator and link inputs ---------------------------------------------------------------
+
+    def arm(self, now_ns: int) -> Refusal | None:
+        refusal = self._arm_refusal(now_ns)
+        self.last_refusal = refusal
+        if refusal is None:
+            self.gate.reset_sequence()  # a restarted upstream may begin a new sequence
+            self._arm_ns = now_ns
+            self._transition(now_ns, Mode.ARMING, Reason.ARM_REQUESTED)
+        return refusal
+
+    def disarm(self, now_ns: int) -> Refusal | None:
+        if self.mode is Mode.ARMING:
+            self._transition(now_ns, Mode.SILENT, Reason.DISARM_REQUESTED)
+            refusal = None
+        elif self.mode in (Mode.SOFT_START, Mode.ACTIVE):
+            self._start_park(now_ns, fast=False, reason=Reason.DISARM_REQUESTED)
+            refusal = None
+        else:
+            refusal = Refusal.NOT_ARMED
+        self.last_refusal = refusal
+        return refusal
+
+    def estop(self, now_ns: int) -> None:
+        if self.mode is not Mode.ESTOP:
+            self._hold_in_place()
+            self._transition(now_ns, Mode.ESTOP, Reason.ESTOP)
+
+    def reset(self, now_ns: int) -> Refusal | None:
+        if self.mode not in (Mode.FAULT, Mode.ESTOP):
+            refusal: Refusal | None = Refusal.NOTHING_TO_RESET
+        elif not self.link_ok:
+            refusal = Refusal.LINK_DOWN
+        elif self._emitting:
+            refusal = Refusal.MOVING  # let the controlled stop finish first
+        else:
+            refusal = None
+            self.faults.clear()
+            for fb in self._feedback:
+                fb.track_since_ns = fb.mismatch_since_ns = None
+            self._transition(now_ns, Mode.SILENT, Reason.RESET)
+        self.last_refusal = refusal
+        return refusal
+
+    def link_fault(self, now_ns: int, detail: str = "") -> None:
+        """The shell lost the port (gone, EOF, write timeout...). Latches FAULT."""
+        self.link_ok = False
+        self._emitting = False  # nothing can be sent; on reconnect we must not resume the old target
+        self._fault(now_ns, FaultCode.SERIAL, detail)
+
+    def link_restored(self, now_ns: int) -> None:
+        """The port is open again. The firmware may have reset: forget feedback and version."""
+        self.link_ok = True
+        self.firmware_version = None
+        self._feedback = [_MotorFeedback(), _MotorFeedback(), _MotorFeedback()]
+        self.parser = smc3.ReplyParser()
+        self._next_poll_ns = self._next_version_ns = now_ns
+
+    def feed_serial(self, now_ns: int, data: bytes) -> None:
+        """Bytes read from the port."""
+        for reply in self.parser.feed(data):
+            if isinstance(reply, smc3.PositionReply):
+                self._on_position(now_ns, reply)
+            elif isinstance(reply, smc3.StatusReply):
+                if reply.disabled_bits & 0x07:
+                    self._fault(now_ns, FaultCode.MOTOR_DISABLED, f"disable bits {reply.disabled_bits:03b}")
+            elif isinstance(reply, smc3.VersionReply):
+                self.firmware_version = reply.version
+
+    # -- the tick -------------------------------------------------------------------------------
+
+    def step(self, now_ns: int, command: PoseCommand | None = None) -> CoreOutput:
+        if command is not None and self.gate.check(now_ns, command) is None:
+            last = self._last_valid_ns
+            if last is None or now_ns - last > self._watchdog_ns:
+                self._stream_start_ns = now_ns  # a new steady stream starts here
+            self._last_valid_ns = now_ns
+            self.commanded_pose = command.pose
+            self._target = self.region.clamp(command.pose)
+
+        mode = self.mode
+        if mode in MOVING_MODES:
+            self._check_feedback_fresh(now_ns)
+        mode = self.mode
+        if mode is Mode.ARMING:
+            self._arming(now_ns)
+        elif mode in (Mode.SOFT_START, Mode.ACTIVE) and not self._stream_alive(now_ns):
+            self._start_park(now_ns, fast=True, reason=Reason.WATCHDOG)
+
+        out = bytearray()
+        if self._emitting and self.link_ok and now_ns >= self._next_frame_ns:
+            behind = (now_ns - self._next_frame_ns) // self._frame_ns
+            frames = 1 + min(behind, 4)  # catch up a short stall; a long one is re-anchored
+            for _ in range(frames):
+                self._frame(now_ns)
+                if not self._emitting:
+                    break
+            if self.motor_targets is not None:
+                out += smc3.encode_targets(channel_targets(self.motor_targets, self.kinematics))
+            self._next_frame_ns += frames * self._frame_ns
+            if self._next_frame_ns <= now_ns:
+                self._next_frame_ns = now_ns + self._frame_ns
+        if self.link_ok:
+            if now_ns >= self._next_poll_ns:
+                out += smc3.FEEDBACK_POLL + smc3.STATUS_POLL
+                self._next_poll_ns = now_ns + round(self.config.feedback_poll_period_s * NS_PER_S)
+            if self.firmware_version is None and now_ns >= self._next_version_ns:
+                out += smc3.VERSION_QUERY
+                self._next_version_ns = now_ns + round(self.config.version_query_period_s * NS_PER_S)
+
+        transitions = tuple(self._transitions)
+        self._transitions.clear()
+        return CoreOutput(bytes(out) if out else None, self._state(now_ns), transitions)
+
+    # -- internals ------------------------------------------------------------------------------
+
+    def _transition(self, now_ns: int, new: Mode, reason: Reason, detail: str = "") -> None:
+        self._transitions.append(Transition(now_ns, self.mode, new, reason, detail))
+        self.mode = new
+        self.last_reason = reason
+
+    def _fault(self, now_ns: int, code: FaultCode, detail: str) -> None:
+        if code not in self.faults:
+            self.faults.append(code)
+        if self.mode in (Mode.FAULT, Mode.ESTOP):
+            return  # already latched; the fault list records the extra cause
+        self._hold_in_place()
+        self._transition(now_ns, Mode.FAULT, _FAULT_REASON[code], detail)
+
+    def _hold_in_place(self) -> None:
+        """Controlled stop: freeze the limiter's target; frames continue until the output settles."""
+        if self.mode in MOVING_MODES and self.link_ok:
+            self._emitting = True
+        self._target_hold = self.limiter.stage1
+
+    def _arm_refusal(self, now_ns: int) -> Refusal | None:
+        mode = self.mode
+        if mode in (Mode.FAULT, Mode.ESTOP):
+            return Refusal.FAULT_LATCHED
+        if mode in (Mode.ARMING, Mode.SOFT_START, Mode.ACTIVE):
+            return Refusal.ALREADY_ARMED
+        if mode is Mode.PARKING:
+            return Refusal.PARKING
+        if not self.link_ok:
+            return Refusal.LINK_DOWN
+        expected = self.config.expected_firmware_version
+        if expected is not None and self.firmware_version != expected:
+            return Refusal.FIRMWARE_UNKNOWN
+        measured = self.delivered_pose()
+        if measured is None or not self._feedback_fresh(now_ns):
+            return Refusal.NO_FEEDBACK
+        if self.region.distance_outside(measured) > math.radians(self.config.start_tolerance_deg):
+            return Refusal.OUTSIDE_ENVELOPE
+        return None
+
+    def _stream_alive(self, now_ns: int) -> bool:
+        last = self._last_valid_ns
+        return last is not None and now_ns - last <= self._watchdog_ns
+
+    def _arming(self, now_ns: int) -> None:
+        if now_ns - self._arm_ns > round(self.config.arming_timeout_s * NS_PER_S):
+            self._transition(now_ns, Mode.SILENT, Reason.ARM_TIMEOUT)
+            return
+        start = self._stream_start_ns
+        if start is None or not self._stream_alive(now_ns) or now_ns - start < self._arm_stream_ns:
+            return
+        measured = self.delivered_pose() if self._feedback_fresh(now_ns) else None
+        if measured is None:
+            return  # keep waiting for feedback (the arming timeout bounds this)
+        if self.region.distance_outside(measured) > math.radians(self.config.start_tolerance_deg):
+            self._transition(now_ns, Mode.SILENT, Reason.OUTSIDE_ENVELOPE)
+            return
+        # Bumpless start: the limiter and the ramp begin at rest where the seat is.
+        self.limiter.reset(measured)
+        self.ramp.reset(self.limiter.output)
+        self._emitting = True
+        self._next_frame_ns = now_ns
+        self._transition(now_ns, Mode.SOFT_START, Reason.STREAM_STEADY)
+
+    def _start_park(self, now_ns: int, *, fast: bool, reason: Reason) -> None:
+        if self.mode is Mode.ACTIVE:
+            self.ramp.reset(self.limiter.stage1)  # from rest where the limiter is heading
+        self._park_fast = fast
+        self._transition(now_ns, Mode.PARKING, reason)
+
+    def _frame(self, now_ns: int) -> None:
+        """One frame period of motion: choose the reference for this mode, limit, record."""
+        cfg = self.config
+        dt = self.limits.frame_period_s
+        deg = self._deg
+        mode = self.mode
+        if mode is Mode.SOFT_START:
+            target = self._target if self._target is not None else self.ramp.pose
+            ref = self.ramp.step(target, cfg.soft_rate_deg_s * deg, cfg.soft_accel_deg_s2 * deg, dt)
+            if self.ramp.distance(target) < cfg.soft_start_done_deg * deg:
+                self._transition(now_ns, Mode.ACTIVE, Reason.SOFT_START_DONE)
+        elif mode is Mode.ACTIVE:
+            ref = self._target if self._target is not None else self.limiter.stage1
+        elif mode is Mode.PARKING:
+            if self._park_fast:
+                rate, accel = cfg.watchdog_park_rate_deg_s, cfg.watchdog_park_accel_deg_s2
+            else:
+                rate, accel = cfg.park_rate_deg_s, cfg.park_accel_deg_s2
+            ref = self.ramp.step(self._park_pose, rate * deg, accel * deg, dt)
+        else:  # FAULT / ESTOP: controlled stop, then quiet
+            ref = self._target_hold
+        pose = self.limiter.step(ref)
+        counts = pose_to_counts(pose, self.kinematics)
+        self.limited_pose = pose
+        self.motor_targets = counts
+        self._sent_history.append((now_ns, counts))
+        self.frames_sent += 1
+        if mode is Mode.PARKING and self.limiter.stationary and self.ramp.distance(self._park_pose) == 0.0:
+            self._emitting = False
+            self._transition(now_ns, Mode.PARKED, Reason.PARK_DONE)
+        elif mode in (Mode.FAULT, Mode.ESTOP) and self.limiter.stationary:
+            self._emitting = False
+
+    def _feedback_fresh(self, now_ns: int) -> bool:
+        timeout = round(self.config.feedback_timeout_s * NS_PER_S)
+        return all(fb.last_ns is not None and now_ns - fb.last_ns <= timeout for fb in self._feedback)
+
+    def _check_feedback_fresh(self, now_ns: int) -> None:
+        if not self._feedback_fresh(now_ns):
+            self._fault(now_ns, FaultCode.FEEDBACK_LOST, "no read-back within the feedback timeout")
+
+    def _on_position(self, now_ns: int, reply: smc3.PositionReply) -> None:
+        index = self._motor_index(reply.motor)
+        if index is None:
+            return
+        fb = self._feedback[index]
+        fb.update(now_ns, float(reply.feedback_counts))
+        fb.firmware_target = reply.target_counts
+        if not self._emitting or self.motor_targets is None:
+            fb.track_since_ns = fb.mismatch_since_ns = None
+            return
+        cfg = self.config
+        sent = self.motor_targets[index]
+        motor = self.kinematics.motors[index]
+        limit = cfg.tracking_error_deg * motor.counts_per_deg
+        position = fb.position
+        if position is not None and abs(position - sent) > limit:
+            if fb.track_since_ns is None:
+                fb.track_since_ns = now_ns
+            elif now_ns - fb.track_since_ns > cfg.tracking_error_time_s * NS_PER_S:
+                self._fault(now_ns, FaultCode.TRACKING_ERROR, f"motor {motor.channel}: {position - sent:+.0f}")
+        else:
+            fb.track_since_ns = None
+        # The read-back target (8 bit) must match something we sent recently: no checksum on the wire.
+        recent = [c[index] for t, c in self._sent_history if now_ns - t <= 200_000_000]
+        if recent and all(abs(reply.target_counts - c) > cfg.target_mismatch_counts for c in recent):
+            if fb.mismatch_since_ns is None:
+                fb.mismatch_since_ns = now_ns
+            elif now_ns - fb.mismatch_since_ns > cfg.target_mismatch_time_s * NS_PER_S:
+                self._fault(
+                    now_ns,
+                    FaultCode.TARGET_MISMATCH,
+                    f"motor {motor.channel}: firmware holds {reply.target_counts}, sent {sent}",
+                )
+        else:
+            fb.mismatch_since_ns = None
+
+    def _motor_index(self, firmware_motor: int) -> int | None:
+        channel = "ABC"[firmware_motor - 1]
+        for i, m in enumerate(self.kinematics.motors):
+            if m.channel == channel:
+                return i
+        return None
+
+    def delivered_pose(self) -> Pose | None:
+        positions = [fb.position for fb in self._feedback]
+        if any(p is None for p in positions):
+            return None
+        return counts_to_pose((positions[0], positions[1], positions[2]), self.kinematics)  # type: ignore[arg-type]
+
+    def _state(self, now_ns: int) -> PlatformState:
+        fbs = self._feedback
+        return PlatformState(
+            time_ns=now_ns,
+            mode=self.mode,
+            commanded_pose=self.commanded_pose,
+            limited_pose=self.limited_pose,
+            delivered_pose=self.delivered_pose(),
+            motor_targets=self.motor_targets,
+            motor_feedback=(fbs[0].position, fbs[1].position, fbs[2].position),
+            motor_velocity=(fbs[0].velocity, fbs[1].velocity, fbs[2].velocity),
+            firmware_targets=(fbs[0].firmware_target, fbs[1].firmware_target, fbs[2].firmware_target),
+            faults=tuple(self.faults),
+            rejected=dict(self.gate.rejected),
+            last_reason=self.last_reason,
+            last_refusal=self.last_refusal,
+            frames_sent=self.frames_sent,
+            link_ok=self.link_ok,
+            firmware_version=self.firmware_version,
+            bad_reply_frames=self.parser.bad_frames,
+        )
