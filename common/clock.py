@@ -104,7 +104,7 @@ class RateKeeper:
     """
 
     rate_hz: float
-    clock: Clock
+    clock: Clock | None  # None: the caller waits elsewhere and only calls take()
     start_ns: int | None = None
     frames: int = 0
     missed_total: int = 0
@@ -122,11 +122,15 @@ class RateKeeper:
 
     def next_deadline_ns(self) -> int:
         if self.start_ns is None:
+            if self.clock is None:
+                raise ValueError("a rate keeper without a clock needs start_ns")
             self.start_ns = self.clock.now_ns()
         return self.deadline_ns(self._next_index)
 
     def wait(self) -> Tick:
         """Sleep until the next frame is due and return it."""
+        if self.clock is None:
+            raise ValueError("wait() needs a clock; use take(now_ns)")
         self.clock.sleep_until(self.next_deadline_ns())
         return self.take(self.clock.now_ns())
 

@@ -135,6 +135,10 @@ class Core:
         """Advance to ``now_ns`` and return (output name, message) pairs to publish."""
         return []
 
+    def take_outputs(self) -> list[tuple[str, Message]]:
+        """Messages produced by control operations, published right after them."""
+        return []
+
     def params_changed(self, changed: dict[str, Any]) -> None:
         """Apply parameters already validated and stored in ``self.params``."""
 
@@ -296,6 +300,8 @@ class ServiceShell:
             pending, self._pending = self._pending, []
         for p in pending:
             p.future.set_result(self._handle(p.request, now_ns))
+        if pending:
+            self._publish(self.core.take_outputs())
 
     def request_stop(self) -> None:
         self._stop.set()

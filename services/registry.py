@@ -10,7 +10,9 @@ import importlib
 
 from drivesim.common.runtime import Core
 
-SERVICES: dict[str, str] = {}
+SERVICES: dict[str, str] = {
+    "physics": "drivesim.services.physics.service:PhysicsService",
+}
 
 
 def load_core_class(name: str) -> type[Core]:

@@ -191,7 +191,7 @@ def test_never_nan_or_inf(start_vx, start_vy, grade, sequence) -> None:
     for control, dt, repeat in sequence:
         for _ in range(repeat):
             vehicle.step(control, dt, grade)
-            values = (vehicle.x, vehicle.y, vehicle.heading, vehicle.vx, vehicle.vy, vehicle.yaw_rate)
-            values += (vehicle.ax, vehicle.ay, vehicle.engine_rpm, vehicle.steer_angle)
+            values = [vehicle.x, vehicle.y, vehicle.heading, vehicle.vx, vehicle.vy, vehicle.yaw_rate]
+            values += [vehicle.ax, vehicle.ay, vehicle.engine_rpm, vehicle.steer_angle]
             assert all(math.isfinite(v) for v in values)
             assert abs(vehicle.vx) < 80.0 and abs(vehicle.yaw_rate) < 10.0
