@@ -16,6 +16,7 @@ Every command that talks to the rig takes --config FILE (or $DRIVESIM_CONFIG), -
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import tomllib
@@ -27,8 +28,13 @@ from drivesim.common.config import ConfigError, RigConfig, load_rig
 from drivesim.common.logs import setup_logging
 from drivesim.common.version import VERSION
 
+# Modules that add their own commands: each has register(subparsers, rig_options) and sets
+# `func` on its parsers with set_defaults(func=handler); handler(args) returns an exit code.
+EXTENSIONS: list[str] = []
 
-def _rig_options(p: argparse.ArgumentParser) -> None:
+
+def rig_options(p: argparse.ArgumentParser) -> None:
+    """Add --config, --rig and --router to a command that talks to the rig."""
     g = p.add_argument_group("rig")
     g.add_argument("--config", metavar="FILE", help="rig file (TOML); default $DRIVESIM_CONFIG or built-in")
     g.add_argument("--rig", metavar="NAME", help="rig name: the key prefix is drivesim/NAME/ (default: 'default')")
@@ -38,11 +44,12 @@ def _rig_options(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def _load(args: argparse.Namespace) -> RigConfig:
+def load_config(args: argparse.Namespace) -> RigConfig:
+    """The rig config for a command with rig_options."""
     return load_rig(args.config).with_overrides(rig=args.rig, router=args.router)
 
 
-def _parse_value(text: str) -> Any:
+def parse_value(text: str) -> Any:
     """A command-line value as TOML would read it: 90, 0.5, true, "lab", [1, 2]."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
@@ -69,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--profile", help="profile name in deploy/profiles or a profile file (default: the rig's, 'embedded')"
     )
     p.add_argument("--host", default="local", help="start only this host's part of the profile (default: local)")
-    _rig_options(p)
+    rig_options(p)
 
     p = sub.add_parser("run", help="run one service in this process")
     p.add_argument("service", help="service name (see 'drivesim run --list') or module:Class")
@@ -79,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="how to join: peer (same host as the router) or client (another machine); default from the rig file",
     )  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
-    _rig_options(p)
+    rig_options(p)
 
     p = sub.add_parser("router", help="run the rig's Zenoh router alone")
     p.add_argument(
@@ -88,28 +95,31 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="listen here instead of the rig's router endpoint",
     )
-    _rig_options(p)
+    rig_options(p)
 
     p = sub.add_parser("status", help="list live services (from liveliness) with their status")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers (default 2)")
-    _rig_options(p)
+    rig_options(p)
 
     p = sub.add_parser("params", help="read or change a running service's parameters")
     p.add_argument("action", choices=["get", "set"])
     p.add_argument("target", help="SERVICE or SERVICE/INSTANCE")
     p.add_argument("values", nargs="*", metavar="KEY=VALUE", help="for set: the parameters to change")
-    _rig_options(p)
+    rig_options(p)
 
     p = sub.add_parser("config", help="show the effective configuration")
     p.add_argument("action", choices=["show"])
     p.add_argument("--json", action="store_true", help="print JSON")
-    _rig_options(p)
+    rig_options(p)
 
     p = sub.add_parser("schemas", help="print the JSON Schema of every message type")
 
     p = sub.add_parser("docs", help="regenerate the key/message table and schemas in docs/ from the registry")
     p.add_argument("--write", metavar="DOCS_DIR", default="docs", help="the docs folder (default: ./docs)")
+
+    for module_name in EXTENSIONS:
+        importlib.import_module(module_name).register(sub, rig_options)
     return parser
 
 
@@ -117,7 +127,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     setup_logging(f"drivesim-{args.command}", args.log)
     try:
-        code = COMMANDS[args.command](args)
+        handler = getattr(args, "func", None) or COMMANDS[args.command]
+        code = handler(args)
     except ConfigError as exc:
         print(f"drivesim: {exc}", file=sys.stderr)
         code = 2
@@ -133,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 def cmd_up(args: argparse.Namespace) -> int:
     from drivesim.services.launcher import Launcher, load_profile
 
-    cfg = _load(args)
+    cfg = load_config(args)
     profile = load_profile(args.profile or cfg.profile)
     return Launcher(profile, cfg, args.config, host=args.host).run()
 
@@ -144,14 +155,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     from drivesim.common.runtime import build_core, run_core
     from drivesim.services.registry import load_core_class
 
-    cfg = _load(args)
+    cfg = load_config(args)
     core_cls = load_core_class(args.service)
     overrides = {}
     for item in args.set:
         key, sep, value = item.partition("=")
         if not sep:
             raise ConfigError(f"--set needs KEY=VALUE, got {item!r}")
-        overrides[key.strip()] = _parse_value(value.strip())
+        overrides[key.strip()] = parse_value(value.strip())
     core = build_core(core_cls, cfg, args.instance, overrides)
     setup_logging(f"{core.service}/{core.instance}", args.log)
     role = args.mode or cfg.zenoh.mode
@@ -163,13 +174,14 @@ def cmd_router(args: argparse.Namespace) -> int:
     from drivesim.services.router import run_router
 
     setup_logging("router", args.log)
-    return run_router(_load(args), args.listen)
+    return run_router(load_config(args), args.listen)
 
 
-def _tool_bus(args: argparse.Namespace) -> Any:
+def tool_bus(args: argparse.Namespace) -> Any:
+    """A client session to the rig for a command-line tool, with a clear error if unreachable."""
     from drivesim.common.bus import Bus
 
-    cfg = _load(args)
+    cfg = load_config(args)
     try:
         return Bus.open(cfg, "client")
     except Exception as exc:  # zenoh raises its own error type for an unreachable router
@@ -177,7 +189,7 @@ def _tool_bus(args: argparse.Namespace) -> Any:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    with _tool_bus(args) as bus:
+    with tool_bus(args) as bus:
         alive = bus.alive(timeout_s=args.timeout)
         statuses = {}
         for _key, st in bus.query("status", timeout_s=args.timeout).replies:
@@ -223,11 +235,11 @@ def cmd_params(args: argparse.Namespace) -> int:
         key, sep, value = item.partition("=")
         if not sep:
             raise ConfigError(f"expected KEY=VALUE, got {item!r}")
-        values[key.strip()] = _parse_value(value.strip())
+        values[key.strip()] = parse_value(value.strip())
     if args.action == "set" and not values:
         raise ConfigError("params set needs at least one KEY=VALUE")
     op = "params.get" if args.action == "get" else "params.set"
-    with _tool_bus(args) as bus:
+    with tool_bus(args) as bus:
         res = bus.query(
             "control",
             ControlRequest(op=op, args=values, origin="drivesim params"),
@@ -252,7 +264,7 @@ def cmd_config(args: argparse.Namespace) -> int:
     from drivesim.services.launcher import load_profile
     from drivesim.services.registry import SERVICES, load_core_class
 
-    cfg = _load(args)
+    cfg = load_config(args)
     profile = load_profile(cfg.profile)
     effective = cfg.as_dict()
     # Every service the profile runs, and any the file configures, with defaults filled in.
