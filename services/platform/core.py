@@ -597,7 +597,7 @@ class PlatformCore:
         positions = [fb.position for fb in self._feedback]
         if any(p is None for p in positions):
             return None
-        return counts_to_pose((positions[0], positions[1], positions[2]), self.kinematics)  # type: ignore[arg-type]
+        return counts_to_pose((positions[0], positions[1], positions[2]), self.kinematics)
 
     def _state(self, now_ns: int) -> PlatformState:
         fbs = self._feedback

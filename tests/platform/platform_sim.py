@@ -1,0 +1,128 @@
+"""Test helpers: an ideal SMC3 plant for the core, and an independent check of emitted frames.
+
+The checker recomputes every limit from the decoded target counts only (no access to the envelope's
+internals), allowing exactly the error that rounding to integer counts can introduce.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from drivesim.services.platform import smc3
+from drivesim.services.platform.core import CoreOutput, PlatformCore
+from drivesim.services.platform.envelope import EnvelopeLimits
+from drivesim.services.platform.kinematics import KinematicsConfig, counts_to_pose
+
+MS = 1_000_000
+
+
+@dataclass
+class IdealPlant:
+    """Motors follow targets at `speed` counts/s; answers polls and the version query at once."""
+
+    core: PlatformCore
+    speed: float = 1200.0
+    positions: dict[str, float] = field(default_factory=lambda: {"A": 512.0, "B": 512.0, "C": 512.0})
+    targets: dict[str, int] = field(default_factory=lambda: {"A": 512, "B": 512, "C": 512})
+    stuck: set[str] = field(default_factory=set)
+    connected: bool = True
+    frames: list[tuple[int, tuple[int, int, int]]] = field(default_factory=list)
+    last_ns: int = 0
+
+    def __post_init__(self) -> None:
+        self.targets = {c: round(p) for c, p in self.positions.items()}
+
+    def apply(self, now_ns: int, out: CoreOutput) -> None:
+        dt = (now_ns - self.last_ns) / 1e9
+        self.last_ns = now_ns
+        for c in "ABC":
+            if c not in self.stuck:
+                step = self.speed * dt
+                self.positions[c] += max(-step, min(step, self.targets[c] - self.positions[c]))
+        if not self.connected or not out.serial:
+            return
+        decoded = smc3.decode_targets(out.serial)
+        if decoded:
+            for ch, v in decoded:
+                self.targets[ch] = v
+            by_channel = dict(decoded)
+            kin = self.core.kinematics
+            self.frames.append((now_ns, tuple(by_channel[m.channel] for m in kin.motors)))  # type: ignore[arg-type]
+        replies = b""
+        if smc3.FEEDBACK_POLL in out.serial:
+            replies += b"".join(
+                smc3.encode_position_reply(i + 1, round(self.positions[c]), self.targets[c])
+                for i, c in enumerate("ABC")
+            )
+        if smc3.STATUS_POLL in out.serial:
+            replies += b"".join(smc3.encode_status_reply(i + 1, 1, 0, 0) for i in range(3))
+        if smc3.VERSION_QUERY in out.serial:
+            replies += smc3.encode_frame("v", 0, smc3.EXPECTED_VERSION)
+        if replies:
+            self.core.feed_serial(now_ns, replies)
+
+
+def contiguous_runs(frames: list[tuple[int, tuple[int, int, int]]], period_ns: int) -> list[list[tuple[int, int, int]]]:
+    runs: list[list[tuple[int, int, int]]] = []
+    last_t = None
+    for t, counts in frames:
+        if last_t is None or t - last_t != period_ns:
+            runs.append([])
+        runs[-1].append(counts)
+        last_t = t
+    return runs
+
+
+def check_frames(
+    frames: list[tuple[int, tuple[int, int, int]]],
+    limits: EnvelopeLimits,
+    kin: KinematicsConfig,
+    *,
+    rate_deg_s: float | None = None,
+    accel_deg_s2: float | None = None,
+) -> None:
+    """Assert every emitted frame is inside the envelope and within rate/accel/jerk limits."""
+    dt = limits.frame_period_s
+    g = kin.geometry
+    cpd = min(m.counts_per_deg for m in kin.motors)
+    # Worst-case pose error (deg) from rounding each count by ≤ 0.5.
+    q_pitch = 0.5 / (cpd * g.pitch_gain)
+    q_roll = 0.5 / (cpd * g.roll_gain)
+    q_yaw = 0.5 / (cpd * g.yaw_gain)
+    quant = (q_pitch, q_roll, q_yaw)
+    rate = rate_deg_s if rate_deg_s is not None else limits.rate_max_deg_s
+    accel = accel_deg_s2 if accel_deg_s2 is not None else limits.accel_max_deg_s2
+    jerk = limits.jerk_max_deg_s3
+    motor_max = limits.motor_angle_max_deg
+    front_max = min(limits.front_travel_deg, motor_max)
+    for run in contiguous_runs(frames, round(dt * 1e9)):
+        poses = [[math.degrees(v) for v in counts_to_pose(c, kin)] for c in run]
+        for counts, pose in zip(run, poses, strict=True):
+            for m, c in zip(kin.motors, counts, strict=True):
+                angle = abs(c - m.centre_count) / m.counts_per_deg
+                assert angle <= motor_max + 0.5 / m.counts_per_deg, (counts, "motor angle")
+            pitch, roll, yaw = pose
+            assert limits.pitch_min_deg - q_pitch <= pitch <= limits.pitch_max_deg + q_pitch, pose
+            assert abs(roll) <= limits.roll_max_deg + q_roll, pose
+            assert abs(yaw) <= limits.yaw_max_deg + q_yaw, pose
+            front = g.pitch_gain * abs(pitch) + g.roll_gain * abs(roll)
+            assert front <= front_max + 1.0 / cpd, (pose, "front travel")
+        for k in range(1, len(run)):
+            for i in range(3):
+                dc = abs(run[k][i] - run[k - 1][i])
+                speed_counts = limits.motor_speed_max_deg_s * kin.motors[i].counts_per_deg * dt
+                assert dc <= speed_counts + 1, (run[k - 1], run[k], "motor speed")
+        for axis in range(3):
+            p = [pose[axis] for pose in poses]
+            q = quant[axis]
+            for n in (1, 2, 5, 10, 20):
+                h = n * dt
+                for k in range(n, len(p)):
+                    assert abs(p[k] - p[k - n]) <= rate * h + 2 * q + 1e-9, ("rate", axis, n, k)
+                for k in range(2 * n, len(p)):
+                    d2 = p[k] - 2 * p[k - n] + p[k - 2 * n]
+                    assert abs(d2) <= accel * h * h + 4 * q + 1e-9, ("accel", axis, n, k, d2)
+                for k in range(3 * n, len(p)):
+                    d3 = p[k] - 3 * p[k - n] + 3 * p[k - 2 * n] - p[k - 3 * n]
+                    assert abs(d3) <= jerk * h**3 + 8 * q + 1e-9, ("jerk", axis, n, k, d3)

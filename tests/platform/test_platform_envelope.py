@@ -1,0 +1,217 @@
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from platform_sim import check_frames
+
+from drivesim.services.platform.envelope import (
+    Envelope,
+    EnvelopeConfigError,
+    EnvelopeLimits,
+    MotionLimiter,
+    PoseCommand,
+    Ramp,
+    RejectReason,
+)
+from drivesim.services.platform.kinematics import KinematicsConfig, Pose, pose_to_counts
+
+KIN = KinematicsConfig()
+LIMITS = EnvelopeLimits()
+PERIOD_NS = round(LIMITS.frame_period_s * 1e9)
+
+nasty = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([1e308, -1e308, math.inf, -math.inf, math.nan, 0.0, 0.5, -0.5, 3.0]),
+    st.floats(min_value=-0.4, max_value=0.4),
+)
+seqs = st.one_of(st.integers(-10, 10**6), st.sampled_from([2**63, -(2**63), 2**200]))
+
+
+@st.composite
+def streams(draw):
+    """(frame index, command or None) for a run of frames, with nasty values and timing."""
+    n = draw(st.integers(20, 250))
+    out = []
+    seq = 0
+    for _ in range(n):
+        kind = draw(st.sampled_from(["good", "good", "good", "none", "nasty", "seq", "stale"]))
+        if kind == "none":
+            out.append(None)
+            continue
+        seq += draw(st.integers(1, 3))
+        pose = [draw(st.floats(-0.4, 0.4)) for _ in range(3)]
+        age_ms = 0
+        s = seq
+        if kind == "nasty":
+            pose[draw(st.integers(0, 2))] = draw(nasty)
+        elif kind == "seq":
+            s = draw(seqs)
+        elif kind == "stale":
+            age_ms = draw(st.sampled_from([-(10**6), -51, 51, 10**6]))
+        out.append((s, age_ms, pose))
+    return out
+
+
+def run_envelope(stream, limits=LIMITS):
+    env = Envelope(limits, KIN.geometry)
+    frames, poses = [], []
+    for k, item in enumerate(stream):
+        now = k * PERIOD_NS
+        cmd = None
+        if item is not None:
+            s, age_ms, pose = item
+            cmd = PoseCommand(s, now - age_ms * 1_000_000, *pose)
+        out = env.step(now, cmd)
+        poses.append(out.pose)
+        frames.append((now, pose_to_counts(out.pose, KIN)))
+    return env, frames, poses
+
+
+def check_float_poses(poses, limits, region):
+    dt = limits.frame_period_s
+    rate, acc, jerk = (
+        math.radians(v) for v in (limits.rate_max_deg_s, limits.accel_max_deg_s2, limits.jerk_max_deg_s3)
+    )
+    rel = 1 + 1e-6
+    for p in poses:
+        assert all(math.isfinite(v) for v in p)
+        assert region.contains(p, tolerance=1e-12), p
+    for axis in range(3):
+        x = [p[axis] for p in poses]
+        v = [(b - a) / dt for a, b in zip(x, x[1:], strict=False)]
+        a = [(b - c) / dt for c, b in zip(v, v[1:], strict=False)]
+        j = [(b - c) / dt for c, b in zip(a, a[1:], strict=False)]
+        assert max(map(abs, v), default=0) <= rate * rel + 1e-12
+        assert max(map(abs, a), default=0) <= acc * rel + 1e-9
+        assert max(map(abs, j), default=0) <= jerk * rel + 1e-6
+
+
+@settings(max_examples=150, deadline=None)
+@given(streams())
+def test_no_frame_outside_envelope_or_limits_whatever_arrives(stream):
+    env, frames, poses = run_envelope(stream)
+    check_float_poses(poses, LIMITS, env.limiter.region)
+    check_frames(frames, LIMITS, KIN)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    streams(),
+    st.floats(1.0, 30.0),
+    st.floats(5.0, 300.0),
+    st.floats(50.0, 3000.0),
+    st.floats(2.0, 9.0),
+)
+def test_narrower_limits_hold_too(stream, rate, accel, jerk, roll):
+    limits = EnvelopeLimits(
+        rate_max_deg_s=rate, accel_max_deg_s2=accel, jerk_max_deg_s3=jerk, roll_max_deg=roll, front_travel_deg=15.0
+    )
+    env, frames, poses = run_envelope(stream, limits)
+    check_float_poses(poses, limits, env.limiter.region)
+    check_frames(frames, limits, KIN)
+
+
+def test_bang_bang_extremes_hit_but_never_exceed_limits():
+    stream = []
+    seq = 0
+    for k in range(600):
+        seq += 1
+        s = 1.0 if (k // 150) % 2 else -1.0
+        stream.append((seq, 0, [s, -s, s]))  # far outside: clamped to the corners
+    env, frames, poses = run_envelope(stream)
+    check_float_poses(poses, LIMITS, env.limiter.region)
+    check_frames(frames, LIMITS, KIN)
+    # The limits are actually reached (the check is not vacuous).
+    speeds = [abs(b.yaw - a.yaw) / LIMITS.frame_period_s for a, b in zip(poses, poses[1:], strict=False)]
+    assert math.degrees(max(speeds)) > 0.9 * LIMITS.rate_max_deg_s
+    region = env.limiter.region
+    assert any(
+        abs(region.geometry.pitch_gain * abs(p.pitch) + region.geometry.roll_gain * abs(p.roll) - region.front_travel)
+        < 1e-6
+        for p in poses
+    )
+
+
+def test_rejections_are_counted_and_hold_without_jump():
+    env = Envelope(LIMITS, KIN.geometry)
+    now = 10**12
+    assert env.step(now, PoseCommand(1, now, 0.05, 0.0, 0.0)).rejected is None
+    cases = [
+        (PoseCommand(2, now, math.nan, 0, 0), RejectReason.NON_FINITE),
+        (PoseCommand(3, now, 0, math.inf, 0), RejectReason.NON_FINITE),
+        (PoseCommand(4, now, 0, 0, 1e308), RejectReason.ABSURD),
+        (PoseCommand(5, now - 60_000_000, 0, 0, 0), RejectReason.STALE),
+        (PoseCommand(6, now + 60_000_000, 0, 0, 0), RejectReason.FUTURE),
+        (PoseCommand(1, now, 0, 0, 0), RejectReason.DUPLICATE),
+        (PoseCommand(0, now, 0, 0, 0), RejectReason.OUT_OF_ORDER),
+        (PoseCommand(-5, now, 0, 0, 0), RejectReason.MALFORMED),
+        (PoseCommand(7, now, "x", 0, 0), RejectReason.MALFORMED),  # type: ignore[arg-type]
+        (PoseCommand(True, now, 0, 0, 0), RejectReason.MALFORMED),
+    ]
+    for cmd, reason in cases:
+        out = env.step(now, cmd)
+        assert out.rejected is reason
+        assert out.target == Pose(0.05, 0.0, 0.0)  # still heading for the last accepted command
+    counts = env.gate.rejected
+    assert counts[RejectReason.NON_FINITE] == 2 and counts[RejectReason.MALFORMED] == 3
+    assert sum(counts.values()) == len(cases)
+    assert env.step(now, PoseCommand(2, now, 0.0, 0.0, 0.0)).rejected is None
+
+
+def test_reset_starts_at_rest_where_the_seat_is():
+    lim = MotionLimiter(LIMITS, KIN.geometry, Pose(0.05, -0.1, 0.02))
+    assert lim.stationary
+    assert lim.step(Pose(0.05, -0.1, 0.02)) == pytest.approx((0.05, -0.1, 0.02))
+
+
+@pytest.mark.parametrize(
+    "widen",
+    [
+        {"pitch_max_deg": 6.7},
+        {"pitch_min_deg": -4.5},
+        {"roll_max_deg": 9.01},
+        {"yaw_max_deg": 11},
+        {"motor_angle_max_deg": 21},
+        {"front_travel_deg": 25},
+        {"motor_speed_max_deg_s": 81},
+        {"rate_max_deg_s": 31},
+        {"accel_max_deg_s2": 301},
+        {"jerk_max_deg_s3": 3001},
+        {"roll_max_deg": float("nan")},
+        {"roll_max_deg": float("inf")},
+        {"roll_max_deg": 0},
+        {"pitch_min_deg": 1.0},
+        {"frame_period_s": 0.5},
+        {"command_max_age_s": 5},
+        {"unknown_key": 1},
+        {"rate_max_deg_s": True},
+    ],
+)
+def test_widening_or_broken_config_is_rejected_at_load(widen):
+    with pytest.raises(EnvelopeConfigError):
+        EnvelopeLimits.from_mapping(widen)
+
+
+def test_limits_are_frozen_and_fingerprinted():
+    limits = EnvelopeLimits.from_mapping({"roll_max_deg": 5.0})
+    with pytest.raises(AttributeError):
+        limits.roll_max_deg = 20.0  # type: ignore[misc]
+    assert limits.fingerprint() != EnvelopeLimits().fingerprint()
+
+
+@given(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(0.01, 0.2), st.floats(0.05, 0.5))
+def test_ramp_respects_rate_and_accel_and_arrives(p, r, y, rate, accel):
+    ramp = Ramp(Pose(p, r, y))
+    dt = 0.01
+    pos = [ramp.pose]
+    for _ in range(20000):
+        pos.append(ramp.step(Pose(0.0, 0.0, 0.0), rate, accel, dt))
+        if ramp.pose == (0.0, 0.0, 0.0) and ramp.speed == 0.0:
+            break
+    assert ramp.pose == (0.0, 0.0, 0.0)
+    for axis in range(3):
+        v = [(b[axis] - a[axis]) / dt for a, b in zip(pos, pos[1:], strict=False)]
+        assert max(map(abs, v)) <= rate * (1 + 1e-9) + 1e-12
+        a = [(b - c) / dt for c, b in zip(v, v[1:], strict=False)]
+        assert max(map(abs, a), default=0) <= accel * (1 + 1e-6) + 1e-9
