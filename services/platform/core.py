@@ -323,6 +323,8 @@ class PlatformCore:
         self._next_poll_ns = now_ns
         self._next_version_ns = now_ns
         self._target_hold = self.limiter.stage1
+        self._soft_prev_target: Pose | None = None
+        self._soft_target_velocity = [0.0, 0.0, 0.0]
 
     # -- operator and link inputs ---------------------------------------------------------------
 
@@ -330,7 +332,11 @@ class PlatformCore:
         refusal = self._arm_refusal(now_ns)
         self.last_refusal = refusal
         if refusal is None:
-            self.gate.reset_sequence()  # a restarted upstream may begin a new sequence
+            # The 1 s of steady stream counts from here, under a fresh sequence baseline (a
+            # restarted upstream may begin a new sequence); nothing from before the arm counts.
+            self.gate.reset_sequence()
+            self._stream_start_ns = self._last_valid_ns = None
+            self._target = None
             self._arm_ns = now_ns
             self._transition(now_ns, Mode.ARMING, Reason.ARM_REQUESTED)
         return refusal
@@ -499,6 +505,8 @@ class PlatformCore:
         # Bumpless start: the limiter and the ramp begin at rest where the seat is.
         self.limiter.reset(measured)
         self.ramp.reset(self.limiter.output)
+        self._soft_prev_target = None
+        self._soft_target_velocity = [0.0, 0.0, 0.0]
         self._emitting = True
         self._next_frame_ns = now_ns
         self._transition(now_ns, Mode.SOFT_START, Reason.STREAM_STEADY)
@@ -517,7 +525,15 @@ class PlatformCore:
         mode = self.mode
         if mode is Mode.SOFT_START:
             target = self._target if self._target is not None else self.ramp.pose
-            ref = self.ramp.step(target, cfg.soft_rate_deg_s * deg, cfg.soft_accel_deg_s2 * deg, dt)
+            # Feed-forward the stream's own (smoothed) velocity so a moving stream can be caught.
+            prev = self._soft_prev_target or target
+            tv = self._soft_target_velocity
+            tv = [0.8 * tv[i] + 0.2 * (target[i] - prev[i]) / dt for i in range(3)]
+            self._soft_target_velocity = tv
+            self._soft_prev_target = target
+            ref = self.ramp.step(
+                target, cfg.soft_rate_deg_s * deg, cfg.soft_accel_deg_s2 * deg, dt, (tv[0], tv[1], tv[2])
+            )
             if self.ramp.distance(target) < cfg.soft_start_done_deg * deg:
                 self._transition(now_ns, Mode.ACTIVE, Reason.SOFT_START_DONE)
         elif mode is Mode.ACTIVE:

@@ -450,7 +450,15 @@ class Ramp:
         v = self.vel
         return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
-    def step(self, target: Pose, rate_max: float, accel_max: float, dt: float) -> Pose:
+    def step(
+        self,
+        target: Pose,
+        rate_max: float,
+        accel_max: float,
+        dt: float,
+        target_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> Pose:
+        """One step towards ``target``; ``target_velocity`` (feed-forward) lets it catch a moving one."""
         p, v = self.pos, self.vel
         d = [target[0] - p[0], target[1] - p[1], target[2] - p[2]]
         dist = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
@@ -467,6 +475,12 @@ class Ramp:
             want = [d[0] / dist * speed, d[1] / dist * speed, d[2] / dist * speed]
         else:
             want = [0.0, 0.0, 0.0]
+        tv = target_velocity
+        if tv[0] or tv[1] or tv[2]:
+            want = [want[0] + tv[0], want[1] + tv[1], want[2] + tv[2]]
+            norm = math.sqrt(want[0] * want[0] + want[1] * want[1] + want[2] * want[2])
+            if norm > rate_max:
+                want = [w * rate_max / norm for w in want]
         dv = [want[0] - v[0], want[1] - v[1], want[2] - v[2]]
         dv_norm = math.sqrt(dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2])
         if dv_norm > a_dt:

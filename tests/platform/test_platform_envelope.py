@@ -1,3 +1,4 @@
+import itertools
 import math
 
 import pytest
@@ -79,9 +80,9 @@ def check_float_poses(poses, limits, region):
         assert region.contains(p, tolerance=1e-12), p
     for axis in range(3):
         x = [p[axis] for p in poses]
-        v = [(b - a) / dt for a, b in zip(x, x[1:], strict=False)]
-        a = [(b - c) / dt for c, b in zip(v, v[1:], strict=False)]
-        j = [(b - c) / dt for c, b in zip(a, a[1:], strict=False)]
+        v = [(b - a) / dt for a, b in itertools.pairwise(x)]
+        a = [(b - c) / dt for c, b in itertools.pairwise(v)]
+        j = [(b - c) / dt for c, b in itertools.pairwise(a)]
         assert max(map(abs, v), default=0) <= rate * rel + 1e-12
         assert max(map(abs, a), default=0) <= acc * rel + 1e-9
         assert max(map(abs, j), default=0) <= jerk * rel + 1e-6
@@ -114,16 +115,14 @@ def test_narrower_limits_hold_too(stream, rate, accel, jerk, roll):
 
 def test_bang_bang_extremes_hit_but_never_exceed_limits():
     stream = []
-    seq = 0
     for k in range(600):
-        seq += 1
         s = 1.0 if (k // 150) % 2 else -1.0
-        stream.append((seq, 0, [s, -s, s]))  # far outside: clamped to the corners
+        stream.append((k + 1, 0, [s, -s, s]))  # far outside: clamped to the corners
     env, frames, poses = run_envelope(stream)
     check_float_poses(poses, LIMITS, env.limiter.region)
     check_frames(frames, LIMITS, KIN)
     # The limits are actually reached (the check is not vacuous).
-    speeds = [abs(b.yaw - a.yaw) / LIMITS.frame_period_s for a, b in zip(poses, poses[1:], strict=False)]
+    speeds = [abs(b.yaw - a.yaw) / LIMITS.frame_period_s for a, b in itertools.pairwise(poses)]
     assert math.degrees(max(speeds)) > 0.9 * LIMITS.rate_max_deg_s
     region = env.limiter.region
     assert any(
@@ -211,7 +210,7 @@ def test_ramp_respects_rate_and_accel_and_arrives(p, r, y, rate, accel):
             break
     assert ramp.pose == (0.0, 0.0, 0.0)
     for axis in range(3):
-        v = [(b[axis] - a[axis]) / dt for a, b in zip(pos, pos[1:], strict=False)]
+        v = [(b[axis] - a[axis]) / dt for a, b in itertools.pairwise(pos)]
         assert max(map(abs, v)) <= rate * (1 + 1e-9) + 1e-12
-        a = [(b - c) / dt for c, b in zip(v, v[1:], strict=False)]
+        a = [(b - c) / dt for c, b in itertools.pairwise(v)]
         assert max(map(abs, a), default=0) <= accel * (1 + 1e-6) + 1e-9
