@@ -163,7 +163,7 @@ class PhysicsService(Core):
         return {"state": Output("vehicle_state"), "events": Output("physics_events")}
 
     def start(self, now_ns: int) -> list[tuple[str, Message]]:
-        self.rate = None if self.p.lockstep else _rate_keeper(self.p.rate_hz, now_ns)
+        self.rate = None if self.p.lockstep else RateKeeper(self.p.rate_hz, clock=None, start_ns=now_ns)
         return []
 
     def next_wakeup_ns(self, now_ns: int) -> int | None:
@@ -259,7 +259,3 @@ class PhysicsService(Core):
             detail["late_p99_us"] = late[int(len(late) * 0.99)] / 1e3
             detail["late_max_us"] = late[-1] / 1e3
         return detail
-
-
-def _rate_keeper(rate_hz: float, now_ns: int) -> RateKeeper:
-    return RateKeeper(rate_hz, clock=None, start_ns=now_ns)
