@@ -15,7 +15,7 @@ from drivesim.services.platform.core import (
     Refusal,
 )
 from drivesim.services.platform.envelope import PoseCommand
-from drivesim.services.platform.kinematics import Pose, counts_to_pose, pose_to_counts
+from drivesim.services.platform.kinematics import NEUTRAL, Pose, counts_to_pose, pose_to_counts
 
 TICK = 5 * MS
 CFG = CoreConfig()
@@ -24,7 +24,7 @@ CFG = CoreConfig()
 class Rig:
     """A core, an ideal plant and a clock stepped every 5 ms."""
 
-    def __init__(self, initial_pose=Pose(0.0, 0.0, 0.0), config=CFG):
+    def __init__(self, initial_pose=NEUTRAL, config=CFG):
         self.core = PlatformCore(config, now_ns=0)
         counts = pose_to_counts(initial_pose, config.kinematics)
         pos = {m.channel: float(c) for m, c in zip(config.kinematics.motors, counts, strict=True)}
