@@ -1,0 +1,1 @@
+"""Motion cueing: each physics frame's vehicle state becomes a platform pose command."""
