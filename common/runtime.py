@@ -123,6 +123,10 @@ class Core:
     def outputs(self) -> dict[str, Output]:
         return {}
 
+    def attach(self, bus: Bus) -> None:
+        """Called once with the shell's bus before any declaration. Only a core that must reach past
+        typed inputs uses it (the recorder's raw subscription to the whole rig); others ignore it."""
+
     def start(self, now_ns: int) -> list[tuple[str, Message]]:
         """Called once in the shell's thread before the first step."""
         return []
@@ -191,6 +195,7 @@ class ServiceShell:
     # -- setup ---------------------------------------------------------
 
     def _declare(self) -> None:
+        self.core.attach(self.bus)
         for name, spec in self.core.inputs().items():
             self._subs[name] = self.bus.subscriber(
                 spec.topic, spec.mode, waker=self.waker if spec.trigger else None, **spec.values
