@@ -21,6 +21,7 @@ from drivesim.common.messages import (
     PlatformCommand,
     PlatformEvent,
     PlatformState,
+    RecorderEvent,
     Status,
     VehicleState,
     WheelFeedback,
@@ -156,6 +157,11 @@ TOPICS: tuple[Topic, ...] = (
         "platform_events", "platform/events", PlatformEvent, Kind.PUB, None, _RECORD, True,
         ("platform",), ("experiment", "viewer"),
         "Platform mode transitions with reason codes, and faults.",
+    ),
+    Topic(
+        "recorder_events", "recorder/events", RecorderEvent, Kind.PUB, None, _RECORD, True,
+        ("recorder",), ("experiment", "viewer"),
+        "Recording files started, split and closed, and write faults (disk full, unwritable).",
     ),
     Topic(
         "params", "params/{service}/{instance}", ParamChange, Kind.PUB, None, _RECORD, True,

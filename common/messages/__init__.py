@@ -24,6 +24,7 @@ from drivesim.common.messages.platform import (
     PlatformState,
     Pose,
 )
+from drivesim.common.messages.recorder import RecorderEvent, RecorderEventKind
 from drivesim.common.messages.system import (
     ControlReply,
     ControlRequest,
@@ -53,6 +54,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     PlatformCommand,
     PlatformState,
     PlatformEvent,
+    RecorderEvent,
 )
 
 
@@ -84,6 +86,8 @@ __all__ = [
     "PlatformMode",
     "PlatformState",
     "Pose",
+    "RecorderEvent",
+    "RecorderEventKind",
     "Status",
     "Struct",
     "VehicleState",
