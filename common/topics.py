@@ -15,6 +15,7 @@ from drivesim.common.messages import (
     ControlReply,
     ControlRequest,
     Controls,
+    ExperimentState,
     Message,
     ParamChange,
     PhysicsEvent,
@@ -22,6 +23,7 @@ from drivesim.common.messages import (
     PlatformEvent,
     PlatformState,
     RecorderEvent,
+    SsqRecord,
     Status,
     VehicleState,
     WheelFeedback,
@@ -162,6 +164,16 @@ TOPICS: tuple[Topic, ...] = (
         "recorder_events", "recorder/events", RecorderEvent, Kind.PUB, None, _RECORD, True,
         ("recorder",), ("experiment", "viewer"),
         "Recording files started, split and closed, and write faults (disk full, unwritable).",
+    ),
+    Topic(
+        "experiment_state", "experiment/state", ExperimentState, Kind.PUB, 1.0, _RECORD, True,
+        ("experiment",), ("viewer", "operator"),
+        "The session's protocol step, lap, exposure time and what the operator is asked for; on change and 1 Hz.",
+    ),
+    Topic(
+        "experiment_ssq", "experiment/ssq", SsqRecord, Kind.PUB, None, _RECORD, True,
+        ("experiment",), ("viewer", "operator"),
+        "Each completed SSQ administration: raw answers, subscale and total scores, lap and crash context.",
     ),
     Topic(
         "params", "params/{service}/{instance}", ParamChange, Kind.PUB, None, _RECORD, True,

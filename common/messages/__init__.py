@@ -17,6 +17,7 @@ from drivesim.common.messages.base import (
     encode,
     wire_encoding,
 )
+from drivesim.common.messages.experiment import ExperimentPhaseKind, ExperimentState, SsqRecord
 from drivesim.common.messages.platform import (
     PlatformCommand,
     PlatformEvent,
@@ -55,6 +56,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     PlatformState,
     PlatformEvent,
     RecorderEvent,
+    ExperimentState,
+    SsqRecord,
 )
 
 
@@ -74,6 +77,8 @@ __all__ = [
     "ControlRequest",
     "Controls",
     "DecodeError",
+    "ExperimentPhaseKind",
+    "ExperimentState",
     "GearSelector",
     "JsonValue",
     "Lifecycle",
@@ -88,6 +93,7 @@ __all__ = [
     "Pose",
     "RecorderEvent",
     "RecorderEventKind",
+    "SsqRecord",
     "Status",
     "Struct",
     "VehicleState",
