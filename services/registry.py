@@ -13,6 +13,7 @@ from drivesim.common.runtime import Core
 SERVICES: dict[str, str] = {
     "physics": "drivesim.services.physics.service:PhysicsService",
     "cueing": "drivesim.services.cueing.service:CueingService",
+    "recorder": "drivesim.services.recorder.service:RecorderService",
 }
 
 
