@@ -12,6 +12,7 @@ from drivesim.common.runtime import Core
 
 SERVICES: dict[str, str] = {
     "physics": "drivesim.services.physics.service:PhysicsService",
+    "input": "drivesim.services.input.service:InputService",
     "cueing": "drivesim.services.cueing.service:CueingService",
     "recorder": "drivesim.services.recorder.service:RecorderService",
 }
