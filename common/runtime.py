@@ -11,12 +11,18 @@ returns, and serves the instance's liveliness token, ``status`` and ``control`` 
 (``params.get`` / ``params.set`` plus the core's own operations, applied between steps so a
 change lands at a frame boundary). Every accepted parameter change is published on the
 recorded ``params`` key.
+
+A core that commands other services returns :class:`Call` s from :meth:`Core.take_calls`; the
+shell makes those control queries on a worker thread, in order, and delivers each
+:class:`CallResult` in the inbox of a later step (:meth:`Inbox.call_results`), so a slow or absent
+service never blocks ``step()``.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import queue
 import signal
 import socket
 import threading
@@ -70,6 +76,27 @@ class Output:
     values: dict[str, str] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class Call:
+    """A control query a core asks its shell to make (``control/<service>/<instance>``)."""
+
+    service: str
+    op: str
+    args: dict[str, Any] = field(default_factory=dict)
+    instance: str = "main"
+    tag: str = ""  # the core's own label, handed back with the result
+    timeout_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class CallResult:
+    call: Call
+    ok: bool  # the service answered and applied the operation
+    answered: bool  # False: nothing answered within the timeout (the service is absent or hung)
+    error: str = ""
+    result: dict[str, Any] = field(default_factory=dict)
+
+
 class Inbox:
     """What a core sees of its inputs at one step."""
 
@@ -77,6 +104,7 @@ class Inbox:
         self._latest: dict[str, Received[Any]] = {}
         self._fresh: dict[str, Received[Any]] = {}
         self._queued: dict[str, list[Received[Any]]] = {}
+        self._call_results: list[CallResult] = []
 
     # Filled by the shell (or a test / replay) before each step.
     def put_latest(self, name: str, item: Received[Any]) -> None:
@@ -99,10 +127,18 @@ class Inbox:
     def queued(self, name: str) -> list[Received[Any]]:
         return self._queued.get(name, [])
 
+    def put_call_results(self, results: list[CallResult]) -> None:
+        self._call_results.extend(results)
+
+    def call_results(self) -> list[CallResult]:
+        """Results of the core's calls that came back since the previous step, in call order."""
+        return self._call_results
+
     def clear_step(self) -> None:
         """Forget what was fresh or queued; called by the shell after each step."""
         self._fresh.clear()
         self._queued.clear()
+        self._call_results = []
 
 
 class Core:
@@ -141,6 +177,11 @@ class Core:
 
     def take_outputs(self) -> list[tuple[str, Message]]:
         """Messages produced by control operations, published right after them."""
+        return []
+
+    def take_calls(self) -> list[Call]:
+        """Control queries to other services, asked for by start, step, control or stop. The shell
+        makes them off the step thread; results arrive in a later step's inbox."""
         return []
 
     def params_changed(self, changed: dict[str, Any]) -> None:
@@ -191,6 +232,11 @@ class ServiceShell:
         self._pubs: dict[str, Publisher[Any]] = {}
         self._has_triggers = False
         self._consecutive_errors = 0
+        self._calls: queue.Queue[Call | None] = queue.Queue()
+        self._calls_in_flight = 0
+        self._call_results: list[CallResult] = []
+        self._calls_lock = threading.Lock()
+        self._call_worker: threading.Thread | None = None
 
     # -- setup ---------------------------------------------------------
 
@@ -289,6 +335,55 @@ class ServiceShell:
         for name, msg in outputs:
             self._pubs[name].put(msg)
 
+    # -- calls to other services (worker thread) ------------------------
+
+    def _send_calls(self) -> None:
+        calls = self.core.take_calls()
+        if not calls:
+            return
+        if self._call_worker is None:
+            self._call_worker = threading.Thread(target=self._call_loop, name=f"{self.service}-calls", daemon=True)
+            self._call_worker.start()
+        with self._calls_lock:
+            self._calls_in_flight += len(calls)
+        for call in calls:
+            self._calls.put(call)
+
+    def _call_loop(self) -> None:
+        while (call := self._calls.get()) is not None:
+            result = self._make_call(call)
+            with self._calls_lock:
+                self._call_results.append(result)
+                self._calls_in_flight -= 1
+            self.waker.poke()
+
+    def _make_call(self, call: Call) -> CallResult:
+        request = ControlRequest(op=call.op, args=call.args, origin=f"{self.service}/{self.instance}")
+        try:
+            res = self.bus.query("control", request, call.timeout_s, service=call.service, instance=call.instance)
+        except Exception as exc:  # a closed session or a bad name: a result, never a dead worker
+            return CallResult(call, ok=False, answered=False, error=f"{type(exc).__name__}: {exc}")
+        if not res.replies:
+            why = "; ".join(e for _, e in res.errors) or f"no answer within {call.timeout_s:g} s"
+            return CallResult(call, ok=False, answered=False, error=f"{call.service}/{call.instance}: {why}")
+        reply = res.replies[0][1]
+        return CallResult(call, ok=reply.ok, answered=True, error=reply.error, result=dict(reply.result))
+
+    def _calls_busy(self) -> bool:
+        with self._calls_lock:
+            return self._calls_in_flight > 0 or bool(self._call_results)
+
+    def _results_waiting(self) -> bool:
+        with self._calls_lock:
+            return bool(self._call_results)
+
+    def _finish_calls(self, timeout_s: float) -> None:
+        """Make the calls still queued (e.g. those of stop()), waiting at most ``timeout_s``."""
+        if self._call_worker is None:
+            return
+        self._calls.put(None)
+        self._call_worker.join(timeout_s)
+
     def _fill_inbox(self) -> None:
         for name, sub in self._subs.items():
             if sub.mode == "latest":
@@ -299,6 +394,9 @@ class ServiceShell:
                 items = sub.drain()
                 if items:
                     self.inbox.put_queued(name, items)
+        with self._calls_lock:
+            results, self._call_results = self._call_results, []
+        self.inbox.put_call_results(results)
 
     def _run_controls(self, now_ns: int) -> None:
         with self._pending_lock:
@@ -307,6 +405,7 @@ class ServiceShell:
             p.future.set_result(self._handle(p.request, now_ns))
         if pending:
             self._publish(self.core.take_outputs())
+            self._send_calls()
 
     def request_stop(self) -> None:
         self._stop.set()
@@ -317,6 +416,7 @@ class ServiceShell:
         self._declare()
         self.publish_params(self.core.params.as_dict(), "config")
         self._publish(self.core.start(self.clock.now_ns()))
+        self._send_calls()
         self.lifecycle = Lifecycle.RUNNING
         log.info("%s/%s running on rig %s", self.service, self.instance, self.bus.rig)
         if ready:
@@ -327,7 +427,7 @@ class ServiceShell:
             now = self.clock.now_ns()
             wake = self.core.next_wakeup_ns(now)
             timeout_ns = 100_000_000 if wake is None else min(max(wake - now, 0), 100_000_000)
-            if self._has_triggers or self._pending:
+            if self._has_triggers or self._pending or self._calls_busy():
                 seen = self.waker.wait(seen, timeout_ns / 1e9) if timeout_ns > 0 else self.waker.version
             elif timeout_ns > 0:
                 self.clock.sleep_until(now + timeout_ns)
@@ -335,7 +435,7 @@ class ServiceShell:
                 break
             now = self.clock.now_ns()
             self._run_controls(now)
-            if wake is not None and now < wake and not self._has_triggers:
+            if wake is not None and now < wake and not self._has_triggers and not self._results_waiting():
                 continue  # woken early (stop or control); the deadline has not come
             self._fill_inbox()
             try:
@@ -354,12 +454,15 @@ class ServiceShell:
             finally:
                 self.inbox.clear_step()
             self._publish(outputs)
+            self._send_calls()
         self.lifecycle = Lifecycle.STOPPING
         try:
             self._publish(self.core.stop(self.clock.now_ns()))
+            self._send_calls()
         except Exception:
             log.exception("%s stop failed", self.service)
         self._run_controls(self.clock.now_ns())
+        self._finish_calls(timeout_s=5.0)
         return code
 
 
