@@ -30,7 +30,9 @@ from drivesim.common.version import VERSION
 
 # Modules that add their own commands: each has register(subparsers, rig_options) and sets
 # `func` on its parsers with set_defaults(func=handler); handler(args) returns an exit code.
-EXTENSIONS: list[str] = []
+EXTENSIONS: list[str] = [
+    "drivesim.services.input.calibrate",
+]
 
 
 def rig_options(p: argparse.ArgumentParser) -> None:
