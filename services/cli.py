@@ -32,6 +32,7 @@ from drivesim.common.version import VERSION
 # `func` on its parsers with set_defaults(func=handler); handler(args) returns an exit code.
 EXTENSIONS: list[str] = [
     "drivesim.services.input.calibrate",
+    "drivesim.services.recorder.cli",
 ]
 
 
