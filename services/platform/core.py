@@ -402,7 +402,8 @@ class PlatformCore:
     # -- the tick -------------------------------------------------------------------------------
 
     def step(self, now_ns: int, command: PoseCommand | None = None) -> CoreOutput:
-        if command is not None and self.gate.check(now_ns, command) is None:
+        fresh = command is not None and self.gate.check(now_ns, command) is None
+        if command is not None and fresh:
             last = self._last_valid_ns
             if last is None or now_ns - last > self._watchdog_ns:
                 self._stream_start_ns = now_ns  # a new steady stream starts here
@@ -420,18 +421,20 @@ class PlatformCore:
             self._start_park(now_ns, fast=True, reason=Reason.WATCHDOG)
 
         out = bytearray()
-        if self._emitting and self.link_ok and now_ns >= self._next_frame_ns:
-            behind = (now_ns - self._next_frame_ns) // self._frame_ns
-            frames = 1 + min(behind, 4)  # catch up a short stall; a long one is re-anchored
-            for _ in range(frames):
-                self._frame(now_ns)
-                if not self._emitting:
-                    break
+        # One limiter frame per write, and writes never closer than the frame period: the
+        # envelope's per-frame bounds are computed for that period, so they hold in real time.
+        # A fresh command is written at once (the seat moves on the frame that drew the
+        # picture); without commands (soft start, parking) the ticks pace the frames. While
+        # following a live stream, a tick writes only if the stream is a whole period late, so
+        # a tick never takes the slot the next command should have.
+        due = now_ns >= self._next_frame_ns
+        if due and self.mode in (Mode.SOFT_START, Mode.ACTIVE) and not fresh:
+            due = now_ns >= self._next_frame_ns + self._frame_ns
+        if self._emitting and self.link_ok and due:
+            self._frame(now_ns)
             if self.motor_targets is not None:
                 out += smc3.encode_targets(channel_targets(self.motor_targets, self.kinematics))
-            self._next_frame_ns += frames * self._frame_ns
-            if self._next_frame_ns <= now_ns:
-                self._next_frame_ns = now_ns + self._frame_ns
+            self._next_frame_ns = now_ns + self._frame_ns
         if self.link_ok:
             if now_ns >= self._next_poll_ns:
                 out += smc3.FEEDBACK_POLL + smc3.STATUS_POLL
