@@ -3,6 +3,7 @@ closer together than the envelope's frame period, whatever the arrival timing.""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 from hypothesis import given, settings
@@ -74,8 +75,8 @@ def test_writes_keep_the_frame_period_and_the_limits_for_any_arrival_timing(gaps
     # Arm only after a steady second: prefix a 90 Hz stream so arming succeeds.
     prefix = [round(k * 1e9 / 90) for k in range(1, 130)]
     shifted = [prefix[-1] + a for a in arrivals]
-    steps, plant = drive(prefix + shifted, pose, shifted[-1] + 500 * MS)
+    _steps, plant = drive(prefix + shifted, pose, shifted[-1] + 500 * MS)
     times = [t for t, _ in plant.frames]
-    assert all(b - a >= PERIOD_NS for a, b in zip(times, times[1:], strict=False))
+    assert all(b - a >= PERIOD_NS for a, b in itertools.pairwise(times))
     # One limiter step per write: the per-frame limits hold over the write sequence itself.
     check_frames([(k * PERIOD_NS, c) for k, (_, c) in enumerate(plant.frames)], CFG.limits, CFG.kinematics)
