@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -19,7 +20,9 @@ PERIOD_NS = round(CFG.limits.frame_period_s * 1e9)
 TICK_NS = 5 * MS
 
 
-def drive(arrivals_ns: list[int], pose_fn, end_ns: int):  # type: ignore[no-untyped-def]
+def drive(
+    arrivals_ns: list[int], pose_fn: Callable[[int], tuple[float, float, float]], end_ns: int
+) -> tuple[list, IdealPlant]:
     """Feed commands at the given times and shell ticks every 5 ms; return per-step records."""
     core = PlatformCore(CFG, now_ns=0)
     plant = IdealPlant(core)
