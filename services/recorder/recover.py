@@ -137,7 +137,7 @@ def recover(source: Path, output: Path | None = None, progress: bool = False) ->
         raise RecoverError("the output must be a different file from the damaged one")
     report = RecoverReport(source, output)
     size = source.stat().st_size
-    tmp = output.with_name(output.name + PART_SUFFIX)
+    tmp = output.with_name(output.name + ".recovering")  # never the source's own .part name
     with source.open("rb") as f:
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise RecoverError(f"{source} is not an MCAP file (bad magic)")
