@@ -63,7 +63,7 @@ def _soft_side(x: float, limit: float, knee: float) -> float:
     if x <= start:
         return x
     width = limit - start
-    return start + width * math.tanh((x - start) / width)
+    return min(limit, start + width * math.tanh((x - start) / width))  # min: rounding at tanh = 1
 
 
 def _inverse_side(y: float, limit: float, knee: float) -> float:
@@ -226,9 +226,11 @@ class TiltTracker:
 
     def step(self, target: float, dt: float) -> float:
         error = target - self.angle
-        # The fastest rate from which we can still stop at the target, capped by the rate limit and
-        # by what closes the gap within this step.
-        wanted = math.copysign(min(self.max_rate, math.sqrt(2.0 * self.max_accel * abs(error)), abs(error) / dt), error)
+        # The fastest rate from which we can still stop at the target in whole steps (v·dt/2 + v²/2a
+        # = gap), capped by the rate limit and by what closes the gap within this step.
+        a = self.max_accel
+        stoppable = a * (math.sqrt(dt * dt / 4.0 + 2.0 * abs(error) / a) - dt / 2.0)
+        wanted = math.copysign(min(self.max_rate, stoppable, abs(error) / dt), error)
         dv = self.max_accel * dt
         self.rate = max(-self.max_rate, min(self.max_rate, self.rate + max(-dv, min(dv, wanted - self.rate))))
         self.angle += self.rate * dt
