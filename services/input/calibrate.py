@@ -42,12 +42,19 @@ class _Extremes:
     low: dict[int, int] = field(default_factory=dict)
     high: dict[int, int] = field(default_factory=dict)
     pressed: set[int] = field(default_factory=set)
+    held_at_start: set[int] | None = None
 
     def add(self, r: DeviceReading) -> None:
         for a, v in r.axes.items():
             self.low[a] = min(v, self.low.get(a, v))
             self.high[a] = max(v, self.high.get(a, v))
+        if self.held_at_start is None:
+            self.held_at_start = set(r.buttons)
         self.pressed |= r.buttons
+
+    def newly_pressed(self) -> set[int]:
+        """Buttons that went down during the step (a shifter still in the last step's slot is not)."""
+        return self.pressed - (self.held_at_start or set())
 
 
 class Calibration:
@@ -120,7 +127,7 @@ class Calibration:
             if combined and step.key == "brake" and moved[0] != self.found["throttle_axis"]:
                 return "this profile has one combined pedal axis, but the brake moved a different axis"
             return None
-        pressed = sorted(s.pressed - self._rest_buttons)
+        pressed = sorted(s.newly_pressed() - self._rest_buttons)
         if pressed:
             self.found[step.key] = pressed
         return None
