@@ -1,0 +1,78 @@
+"""A test publisher: three message types at a fixed rate, a known number of each, then silence.
+
+Run by the real `drivesim run tests.recorder.burst:Burst`; its status says how many it sent, so
+a test can hold the recording against the publisher's own sequence counters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from drivesim.common.config import Params, param
+from drivesim.common.messages import Controls, GearSelector, Message, PhysicsEvent, PhysicsEventKind, WheelFeedback
+from drivesim.common.runtime import Core, Inbox, Output
+
+OUTPUT_TOPICS = ("controls", "wheel_feedback", "physics_events")
+
+
+@dataclass
+class BurstParams(Params):
+    rate_hz: float = param(1000.0, "messages per second on each key", unit="Hz", min=1, max=5000)
+    count: int = param(1000, "messages per key, then stop publishing", min=1)
+
+
+class Burst(Core):
+    service = "burst"
+    params_type = BurstParams
+
+    def __init__(self, params: Params, instance: str = "main") -> None:
+        super().__init__(params, instance)
+        self.sent = 0
+        self._next = 0
+
+    @property
+    def p(self) -> BurstParams:
+        assert isinstance(self.params, BurstParams)
+        return self.params
+
+    def outputs(self) -> dict[str, Output]:
+        return {name: Output(name) for name in OUTPUT_TOPICS}
+
+    def next_wakeup_ns(self, now_ns: int) -> int | None:
+        if self.sent >= self.p.count:
+            return None
+        if self._next == 0:
+            self._next = now_ns
+        return self._next
+
+    def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
+        if self.sent >= self.p.count or now_ns < self._next:
+            return []
+        self._next += int(1e9 / self.p.rate_hz)
+        i = self.sent
+        self.sent += 1
+        return [
+            (
+                "controls",
+                Controls(
+                    frame=i,
+                    steering_wheel_angle=0.001 * (i % 500),
+                    throttle=0.5,
+                    brake=0.0,
+                    throttle_raw=0.5,
+                    brake_raw=0.0,
+                    gear_selector=GearSelector.DRIVE,
+                    buttons=["a"] if i % 2 else [],
+                    source="burst",
+                ),
+            ),
+            ("wheel_feedback", WheelFeedback(frame=i, frequency_hz=20.0, magnitude=(i % 100) / 100)),
+            (
+                "physics_events",
+                PhysicsEvent(frame=i, kind=PhysicsEventKind.LAP, sim_time=i / 1000, lap=i, detail={"n": i}),
+            ),
+        ]
+
+    def status_detail(self) -> dict[str, Any]:
+        return {"sent": self.sent, "done": self.sent >= self.p.count}

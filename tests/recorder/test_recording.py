@@ -1,0 +1,205 @@
+"""The recorder with real processes and a real router: no loss at 1000 Hz, unknown and malformed
+payloads kept byte for byte, control operations, rotation, and every file opened by the official
+MCAP reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import msgpack
+import pytest
+from mcap.reader import make_reader
+
+from drivesim.common.runtime import wait_until
+
+from ..conftest import Rig
+from .conftest import (
+    BURST_KEYS,
+    burst_sent,
+    channel_received,
+    control,
+    read_recording,
+    recording,
+    run_tool,
+    start_burst,
+    start_recorder,
+    status_of,
+    wait_recording,
+)
+
+pytestmark = pytest.mark.slow
+
+COUNT = 10_500  # per key, at 1000 Hz: 10.5 s of traffic
+
+
+def test_1000_hz_on_three_keys_recorded_without_loss_and_odd_payloads_kept(rig: Rig, tmp_path: Path) -> None:
+    out = tmp_path / "runs"
+    start_recorder(rig, out)
+    with rig.client() as bus:
+        wait_recording(bus)
+        start_burst(rig, 1000, COUNT)
+        prefix = bus.prefix
+        unknown_key = f"{prefix}/lab/custom/blob"
+        odd = [os.urandom(37), b"", b"\x00\xff not msgpack", msgpack.packb([1, 2, 3])]
+        # A registry key with a payload its type rejects, and a key the registry does not know.
+        bad_on_known = msgpack.packb({"seq": 0, "mode": 12})
+        assert wait_until(lambda: burst_sent(bus) > 100, 20.0), "the publisher never started"
+        for payload in odd:
+            bus.session.put(unknown_key, payload)
+        bus.session.put(f"{prefix}/platform/events", bad_on_known)
+
+        assert wait_until(lambda: (st := status_of(bus, "burst")) is not None and st.detail["done"], 60.0)
+        st = status_of(bus, "burst")
+        assert st is not None
+        for name in ("controls", "wheel_feedback", "physics_events"):
+            assert st.counters[f"out:{name}:sent"] == COUNT  # the publisher's own sequence counters
+        for key in BURST_KEYS:
+            assert wait_until(lambda key=key: channel_received(bus, key) == COUNT, 20.0), key
+        rec_status = status_of(bus, "recorder")
+        assert rec_status is not None and rec_status.detail["lost"] == 0
+        reply = control(bus, "stop")
+        assert reply.ok, reply.error
+        path = Path(str(reply.result["path"]))
+
+    assert path.parent == out and path.suffix == ".mcap" and path.exists()
+    assert not list(out.glob("*.part")), "the clean close renames the .part file"
+    rec = read_recording(path)
+    for key in BURST_KEYS:
+        full = f"{prefix}/{key}"
+        assert rec.seqs(full) == list(range(COUNT)), f"{key}: lost or reordered messages"
+        ch = rec.channels[full]
+        assert ch.message_encoding == "msgpack"
+        assert ch.metadata["zenoh.encoding"].startswith("application/msgpack;drivesim.")
+        assert ch.metadata["key"] == full
+        assert rec.schemas[full] is not None and rec.schemas[full].encoding == "jsonschema"
+        assert json.loads(rec.schemas[full].data)["title"] == rec.schemas[full].name
+        msgs = rec.messages[full]
+        assert [m.sequence for m in msgs] == list(range(COUNT))  # the per-channel counter
+        assert all(m.publish_time > 0 and m.log_time >= m.publish_time - 50_000_000 for m in msgs)
+
+    # Unknown key: no schema, raw bytes as they were put.
+    assert [m.data for m in rec.messages[unknown_key]] == odd
+    assert rec.schemas[unknown_key] is None
+    assert rec.channels[unknown_key].metadata["zenoh.encoding"] == "zenoh/bytes"
+    # Malformed on a registry key: kept on its channel, with that type's schema.
+    assert [m.data for m in rec.messages[f"{prefix}/platform/events"]] == [bad_on_known]
+    assert rec.schemas[f"{prefix}/platform/events"].name == "drivesim.PlatformEvent.v1"
+
+    session = rec.metadata["drivesim.session"]
+    assert session["rig"] == rig.name and session["software_version"]
+    closing = rec.metadata["drivesim.recording_summary"]
+    assert closing["lost_since_start"] == "0"
+    channels = json.loads(closing["channels"])
+    assert all(channels[f"{prefix}/{k}"]["lost"] == 0 and channels[f"{prefix}/{k}"]["gaps"] == 0 for k in BURST_KEYS)
+    assert channels[f"{prefix}/input/controls"]["messages_in_file"] == COUNT
+
+    # inspect, and the JSON export, read through the CLI; the export opens in the official reader.
+    shown = run_tool("inspect", str(path), "--json")
+    assert shown.returncode == 0, shown.stderr
+    info = json.loads(shown.stdout)
+    by_key = {c["key"]: c for c in info["channels"]}
+    assert by_key[f"{prefix}/input/controls"]["messages"] == COUNT and info["lost"] == 0
+    assert 500 < by_key[f"{prefix}/input/controls"]["rate_hz"] < 1500
+    assert info["duration_s"] > 9.0
+    exported = path.with_name("export.mcap")
+    csv_dir = path.parent / "csv"
+    done = run_tool("export", str(path), "--json", str(exported), "--csv", str(csv_dir))
+    assert done.returncode == 0, done.stderr
+    with exported.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == sum(len(v) for v in rec.messages.values())
+        seen = 0
+        for schema, channel, message in reader.iter_messages(topics=[f"{prefix}/physics/events"]):
+            assert channel.message_encoding == "json" and schema is not None and schema.encoding == "jsonschema"
+            body = json.loads(message.data)
+            assert body["seq"] == seen and body["detail"] == {"n": seen} and body["kind"] == "lap"
+            seen += 1
+        assert seen == COUNT
+        raw = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=[unknown_key])]
+    assert raw[0].keys() == {"raw_base64"}  # garbage stays visible
+    rows = (csv_dir / "input.controls.csv").read_text().splitlines()
+    assert len(rows) == COUNT + 1
+    header = rows[0].split(",")
+    assert {"log_time_ns", "seq", "steering_wheel_angle", "buttons.0"} <= set(header)
+
+
+def test_start_split_stop_ids_and_rotation(rig: Rig, tmp_path: Path) -> None:
+    out = tmp_path / "runs"
+    start_recorder(rig, out, "autostart=false", "max_file_s=1.5")
+    with rig.client() as bus:
+        assert wait_until(lambda: status_of(bus, "recorder") is not None, 20.0)
+        assert not recording(bus)
+        events = bus.subscriber("recorder_events", "queue")
+        start_burst(rig, 200, 100_000)
+        assert wait_until(lambda: burst_sent(bus) > 10, 20.0)
+
+        refused = control(bus, "split")
+        assert not refused.ok and "not recording" in refused.error
+        bad = control(bus, "start", session_id="a/b")
+        assert not bad.ok and "session_id" in bad.error
+        started = control(bus, "start", session_id="S01", participant_id="P07")
+        assert started.ok, started.error
+        first = Path(str(started.result["path"]))
+        assert "S01_P07" in first.name
+        assert wait_until(lambda: channel_received(bus, "input/controls") > 50, 10.0)
+        split = control(bus, "split")
+        assert split.ok, split.error
+        assert split.result["closed"] == str(first)
+        # Rotation by time: at least one more file within a few seconds.
+        assert wait_until(lambda: len(list(out.glob("*.mcap"))) >= 3, 10.0), list(out.iterdir())
+        stopped = control(bus, "stop")
+        assert stopped.ok and stopped.result["recording"] is False
+        assert not recording(bus)
+        kinds = []
+        assert wait_until(lambda: kinds.extend(e.msg.kind.value for e in events.drain()) or "stopped" in kinds, 5.0)
+
+    assert kinds[0] == "started" and "split" in kinds
+    files = sorted(out.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    assert not list(out.glob("*.part"))
+    seqs: list[int] = []
+    for path in files:
+        rec = read_recording(path)
+        assert rec.metadata["drivesim.session"]["session_id"] == "S01"
+        assert rec.metadata["drivesim.session"]["participant_id"] == "P07"
+        assert "drivesim.recording_summary" in rec.metadata
+        seqs += rec.seqs(f"drivesim/{rig.name}/input/controls")
+    # The files follow on from each other: no message lost or doubled at a split.
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def test_kill_9_mid_session_then_recover_keeps_all_but_the_last_second(rig: Rig, tmp_path: Path) -> None:
+    out = tmp_path / "runs"
+    rate = 500
+    recorder = start_recorder(rig, out, "flush_interval_s=0.5")
+    with rig.client() as bus:
+        wait_recording(bus)
+        start_burst(rig, rate, 1_000_000)
+        assert wait_until(lambda: channel_received(bus, "input/controls") > 4 * rate, 30.0)
+        recorder.send_signal(signal.SIGKILL)
+        sent_at_kill = burst_sent(bus)  # the publisher's counter, read right after the kill
+        recorder.wait(timeout=5)
+    assert sent_at_kill > 4 * rate
+    parts = list(out.glob("*.mcap.part"))
+    assert len(parts) == 1 and not list(out.glob("*.mcap"))
+
+    done = run_tool("recover", str(parts[0]), "--json")
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    fixed = Path(report["output"])
+    assert fixed.name == parts[0].name.removesuffix(".part")
+    rec = read_recording(fixed)  # the official reader opens it, summary and all
+    with fixed.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None and summary.statistics.message_count > 0
+    assert "drivesim.session" in rec.metadata and "drivesim.recovered" in rec.metadata
+    for key in BURST_KEYS:
+        seqs = rec.seqs(f"drivesim/{rig.name}/{key}")
+        assert seqs == list(range(len(seqs))), f"{key}: a hole inside the recovered part"
+        missing = sent_at_kill - len(seqs)
+        # What a crash may lose: the open chunk (≤ flush_interval_s) plus what was in flight.
+        assert 0 <= missing <= rate * 1.0, f"{key}: {missing} of {sent_at_kill} lost (> 1 s at {rate} Hz)"
