@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from typing import Any
 
 import pytest
 
-from drivesim.common.messages import Controls, GearSelector, PlatformCommand, VehicleState
+from drivesim.common.messages import ControlRequest, Controls, GearSelector, PlatformCommand, VehicleState
 from drivesim.common.runtime import wait_until
 from drivesim.services.cueing.base import GRAVITY, PlatformLimits
 
@@ -63,6 +64,22 @@ def test_physics_and_cueing_give_one_command_per_frame_with_pitch_following_the_
 
         assert wait_until(answered_up_to_cutoff, 5.0)
 
+        status = bus.query("status", timeout_s=2.0, service="cueing", instance="study").replies[0][1]
+        assert status.detail["algorithm"] == "study" and status.detail["frames"] >= len(commands) - 5
+
+        # A live switch over the bus lands at a frame boundary and does not jump.
+        switched: list[PlatformCommand] = []
+        request = ControlRequest(op="params.set", args={"algorithm": "classical", "term": 2})
+        reply = bus.query("control", request, service="cueing", instance="study").replies[0][1]
+        assert reply.ok, reply.error
+
+        def switched_for_a_while() -> bool:
+            controls.put(throttle)
+            switched.extend(r.msg for r in command_sub.drain())
+            return sum(c.algorithm == "classical" for c in switched) >= 45
+
+        assert wait_until(switched_for_a_while, 10.0)
+
     command_frames = [c.frame for c in commands]
     assert len(command_frames) == len(set(command_frames)), "a frame was answered twice"
     assert set(command_frames) <= set(states), "a command carries a frame id physics never published"
@@ -81,3 +98,9 @@ def test_physics_and_cueing_give_one_command_per_frame_with_pitch_following_the_
     late = accelerating[len(accelerating) // 2 :]  # past any start-up blend
     for state, pitch in late:
         assert pitch == pytest.approx(pitch_limit.soft(0.4 * state.ax / GRAVITY), abs=math.radians(0.05))
+
+    first = next(i for i, c in enumerate(switched) if c.algorithm == "classical")
+    assert all(c.term == 2 for c in switched[first:]) and all(c.term == 0 for c in switched[:first])
+    for before, after in itertools.pairwise(switched[max(first - 1, 0) :]):
+        frames = after.frame - before.frame
+        assert frames > 0 and abs(after.pose.pitch - before.pose.pitch) <= math.radians(3.0) / 90 * frames * 1.01
