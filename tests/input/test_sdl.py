@@ -12,7 +12,7 @@ from drivesim.common.bus import Received
 from drivesim.common.messages import Controls, GearSelector, VehicleState, WheelFeedback
 from drivesim.common.runtime import Inbox
 from drivesim.services.input.calibrate import Calibration, read_joystick, run_calibration
-from drivesim.services.input.processing import Mapper
+from drivesim.services.input.processing import DeviceReading, Mapper
 from drivesim.services.input.profile import load_profile
 from drivesim.services.input.service import InputParams, InputService
 from drivesim.services.physics.core import PhysicsCore
@@ -174,7 +174,7 @@ def test_calibration_records_the_virtual_wheels_axes_and_buttons(wheel: VirtualW
     said: list[str] = []
     reads = 0
 
-    def read():  # type: ignore[no-untyped-def]
+    def read() -> DeviceReading:
         nonlocal reads
         reads += 1
         return read_joystick(wheel.joystick)
