@@ -163,6 +163,7 @@ class RecordingFile:
             self.writer.start(profile=PROFILE, library=LIBRARY)
         except BaseException:
             os.close(self._fd)
+            self.part_path.unlink(missing_ok=True)  # not even the header went in: nothing to keep
             raise
 
     @property

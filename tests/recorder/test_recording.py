@@ -155,8 +155,13 @@ def test_start_split_stop_ids_and_rotation(rig: Rig, tmp_path: Path) -> None:
         stopped = control(bus, "stop")
         assert stopped.ok and stopped.result["recording"] is False
         assert not recording(bus)
-        kinds = []
-        assert wait_until(lambda: kinds.extend(e.msg.kind.value for e in events.drain()) or "stopped" in kinds, 5.0)
+        kinds: list[str] = []
+
+        def saw_stopped() -> bool:
+            kinds.extend(e.msg.kind.value for e in events.drain())
+            return "stopped" in kinds
+
+        assert wait_until(saw_stopped, 5.0)
 
     assert kinds[0] == "started" and "split" in kinds
     files = sorted(out.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
