@@ -1,0 +1,1 @@
+"""The experiment service: the study protocol, the SSQ, results and the report."""

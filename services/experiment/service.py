@@ -1,0 +1,294 @@
+"""The experiment service: runs one participant's session of a protocol.
+
+- Reads ``physics_events`` (lap, crash; every one, in order) and ``vehicle_state`` (latest).
+- Commands physics (``reset``, ``hold``, ``release``), the platform (``arm``, ``disarm``,
+  ``estop``) and the recorder (``start``, ``split``, ``stop``) through the runtime's asynchronous
+  calls: a missing or slow service never stalls the protocol; failures are counted and logged.
+- Publishes its phase on ``experiment/state`` (on change and every second) and each completed
+  SSQ on ``experiment/ssq``; every record goes first to the session's fsynced log (results.py).
+- A session starts at start-up when ``participant`` is set, else with the ``start`` operation.
+  An unfinished session of the same participant is resumed (answers already given are kept).
+- Control operations: ``start`` (participant, protocol, new_session), ``state``, ``answer``
+  (administration, item, value), ``fms`` (value), ``continue``, ``crash``, ``abort`` (reason,
+  estop).
+
+Not in the embedded profile's always-running list: a session is started per participant, by
+the operator console (``drivesim experiment run``) or ``drivesim run experiment --set participant=...``.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from drivesim.common.config import ConfigError, Params, param
+from drivesim.common.messages import ExperimentPhaseKind, ExperimentState, Message, SsqRecord
+from drivesim.common.runtime import Call, ControlError, Core, Inbox, Input, Output
+from drivesim.common.topics import check_name
+from drivesim.services.experiment.engine import Command, Engine, Refused
+from drivesim.services.experiment.protocol import Protocol, load_protocol
+from drivesim.services.experiment.results import SessionStore
+
+log = logging.getLogger("drivesim.experiment")
+
+STATE_PERIOD_NS = 1_000_000_000
+_DERIVED_TRIGGERS = {"session", "resume", "lap", "trial_end", "ssq", "end", "fms"}
+
+
+def check_participant(value: str) -> str:
+    try:
+        return check_name(value, "participant")
+    except ValueError as exc:
+        raise ConfigError(str(exc), "participant") from None
+
+
+@dataclass
+class ExperimentParams(Params):
+    participant: str = param("", "participant code; empty = wait for the 'start' operation", live=False)
+    protocol: str = param("study", "protocol: a shipped name (study, demo) or a TOML file", live=False)
+    results_dir: str = param("results", "folder for the session results (one folder per participant)", live=False)
+    new_session: bool = param(False, "start a new session even if the participant's last is unfinished", live=False)
+    physics: str = param("main", "physics instance to command", live=False)
+    platform: str = param("main", "platform instance to command", live=False)
+    recorder: str = param("main", "recorder instance to command", live=False)
+
+    def check(self) -> None:
+        if self.participant:
+            check_participant(self.participant)
+        try:
+            load_protocol(self.protocol)
+        except ConfigError as exc:
+            raise ConfigError(str(exc), "protocol") from None
+
+
+class ExperimentService(Core):
+    service = "experiment"
+    params_type = ExperimentParams
+
+    def __init__(self, params: Params, instance: str = "main") -> None:
+        super().__init__(params, instance)
+        self.engine: Engine | None = None
+        self.store: SessionStore | None = None
+        self._calls: list[Call] = []
+        self._outbox: list[tuple[str, Message]] = []
+        self._last_state: dict[str, Any] | None = None
+        self._last_state_ns = 0
+        self._failures: collections.Counter[str] = collections.Counter()
+
+    @property
+    def p(self) -> ExperimentParams:
+        assert isinstance(self.params, ExperimentParams)
+        return self.params
+
+    def inputs(self) -> dict[str, Input]:
+        return {
+            "events": Input("physics_events", mode="queue", trigger=True),
+            "vehicle": Input("vehicle_state", mode="latest"),
+        }
+
+    def outputs(self) -> dict[str, Output]:
+        return {"state": Output("experiment_state"), "ssq": Output("experiment_ssq")}
+
+    # ------------------------------------------------------------ session
+
+    def open_session(self, now_ns: int, participant: str, protocol: Protocol, new: bool = False) -> dict[str, Any]:
+        store, records = SessionStore.open(Path(self.p.results_dir), participant, new=new)
+        self.store = store
+        self.engine = Engine(protocol, store.session, participant)
+        self.engine.begin(now_ns, records)
+        if records:
+            log.info("resumed session %s at step %d (%s)", store.session, self.engine.index, store.folder)
+        else:
+            log.info("new session %s in %s", store.session, store.folder)
+        self._flush(now_ns)
+        return {"session": store.session, "folder": str(store.folder), "resumed": bool(records)}
+
+    def start(self, now_ns: int) -> list[tuple[str, Message]]:
+        if self.p.participant:
+            self.open_session(now_ns, self.p.participant, load_protocol(self.p.protocol), self.p.new_session)
+        return self._take_outbox() + self._state_output(now_ns, force=True)
+
+    def _flush(self, now_ns: int) -> None:
+        """Write the engine's records to the log (fsync) before anything is said about them."""
+        assert self.engine is not None and self.store is not None
+        records = self.engine.take_records()
+        self.store.append(records)
+        if any(r["type"] in _DERIVED_TRIGGERS for r in records):
+            self.store.write_derived()
+        for r in records:
+            if r["type"] == "ssq":
+                fields = {k: v for k, v in r.items() if k not in ("type", "step", "session_s")}
+                self._outbox.append(("ssq", SsqRecord(**fields)))
+        self._calls.extend(self._call_for(c) for c in self.engine.take_commands())
+
+    def _call_for(self, cmd: Command) -> Call:
+        instance = {"physics": self.p.physics, "platform": self.p.platform, "recorder": self.p.recorder}[cmd.target]
+        return Call(cmd.target, cmd.op, dict(cmd.args), instance=instance, tag=cmd.target)
+
+    def _take_outbox(self) -> list[tuple[str, Message]]:
+        out, self._outbox = self._outbox, []
+        return out
+
+    # ------------------------------------------------------------ state
+
+    def state_dict(self, now_ns: int) -> dict[str, Any]:
+        if self.engine is not None:
+            return self.engine.state(now_ns)
+        return {
+            "session": "",
+            "participant": "",
+            "protocol": self.p.protocol,
+            "phase": "idle",
+            "kind": "idle",
+            "step": 0,
+            "steps": 0,
+            "trial": 0,
+            "trials": 0,
+            "phase_elapsed_s": 0.0,
+            "phase_duration_s": 0.0,
+            "exposure_s": 0.0,
+            "car": "",
+            "platform": "",
+            "waiting_for": "",
+            "administration": 1,
+            "ssq_item": 0,
+            "fms_due": False,
+            "fms": -1,
+            "crashes": 0,
+            "lap_times": [],
+            "warnings": 0,
+        }
+
+    def _state_output(self, now_ns: int, force: bool = False) -> list[tuple[str, Message]]:
+        state = self.state_dict(now_ns)
+        # Elapsed and exposure times change every step; only a change of anything else is news.
+        changed = {k: v for k, v in state.items() if k not in ("phase_elapsed_s", "exposure_s")}
+        last = self._last_state
+        if not force and last == changed and now_ns - self._last_state_ns < STATE_PERIOD_NS:
+            return []
+        self._last_state = changed
+        self._last_state_ns = now_ns
+        msg = ExperimentState(**{**state, "kind": ExperimentPhaseKind(state["kind"])})
+        return [("state", msg)]
+
+    # ------------------------------------------------------------ loop
+
+    def next_wakeup_ns(self, now_ns: int) -> int | None:
+        wake = self._last_state_ns + STATE_PERIOD_NS
+        if self.engine is not None and (deadline := self.engine.next_deadline_ns()) is not None:
+            wake = min(wake, deadline)
+        return wake
+
+    def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
+        for result in inbox.call_results():
+            if not result.ok:
+                self._note_failure(result.call, result.error, result.answered)
+        if self.engine is not None:
+            events = [item.msg for item in inbox.queued("events")]
+            vehicle = inbox.latest("vehicle")
+            self.engine.step(now_ns, events, vehicle.msg if vehicle is not None else None)
+            self._flush(now_ns)
+        return self._take_outbox() + self._state_output(now_ns)
+
+    def _note_failure(self, call: Call, error: str, answered: bool) -> None:
+        what = f"{call.service}.{call.op}"
+        self._failures[what] += 1
+        self.counters.add(f"{call.service}_refused" if answered else f"{call.service}_absent")
+        if self.engine is not None:
+            self.engine.command_failed()
+        self.last_error = f"{what}: {error}"
+        n = self._failures[what]
+        if n <= 3 or n % 100 == 0:
+            # An absent platform or recorder is expected on a bare rig: the session goes on.
+            log.warning("%s %s (%d so far): %s", what, "refused" if answered else "got no answer", n, error)
+
+    def take_calls(self) -> list[Call]:
+        calls, self._calls = self._calls, []
+        return calls
+
+    def take_outputs(self) -> list[tuple[str, Message]]:
+        return self._take_outbox()
+
+    # ------------------------------------------------------------ operations
+
+    def control(self, op: str, args: dict[str, Any], now_ns: int) -> dict[str, Any]:
+        if op == "start":
+            return self._op_start(args, now_ns)
+        if op == "state":
+            return self.state_dict(now_ns)
+        engine = self.engine
+        if engine is None:
+            raise ControlError("no session is running; use 'start' with a participant")
+        try:
+            result: dict[str, Any] = {}
+            if op == "answer":
+                rec = engine.answer(now_ns, _int(args, "administration"), _int(args, "item"), _int(args, "value"))
+                if rec is not None:
+                    result["completed"] = {k: rec[k] for k in ("administration", "label", "total")}
+            elif op == "fms":
+                engine.fms(now_ns, _int(args, "value"))
+            elif op == "continue":
+                engine.cont(now_ns)
+            elif op == "crash":
+                engine.mark_crash(now_ns)
+            elif op == "abort":
+                engine.abort(now_ns, str(args.get("reason", "")), estop=bool(args.get("estop", False)))
+            else:
+                raise ControlError(
+                    f"unknown operation {op!r}; experiment knows start, state, answer, fms, continue, crash, abort"
+                )
+        except Refused as exc:
+            raise ControlError(str(exc)) from None
+        self._flush(now_ns)
+        self._outbox.extend(self._state_output(now_ns, force=True))
+        return {**result, "state": engine.state(now_ns)}
+
+    def _op_start(self, args: dict[str, Any], now_ns: int) -> dict[str, Any]:
+        if self.engine is not None and self.engine.running:
+            raise ControlError(f"session {self.engine.session} is running; abort it first")
+        participant = args.get("participant")
+        if not isinstance(participant, str) or not participant:
+            raise ControlError("start needs a participant code")
+        try:
+            check_participant(participant)
+            protocol = load_protocol(str(args.get("protocol", self.p.protocol)))
+        except ConfigError as exc:
+            raise ControlError(str(exc)) from None
+        if self.store is not None:
+            self.store.close()
+        result = self.open_session(now_ns, participant, protocol, bool(args.get("new_session", False)))
+        self._outbox.extend(self._state_output(now_ns, force=True))
+        return result
+
+    def stop(self, now_ns: int) -> list[tuple[str, Message]]:
+        # The session stays resumable; only make the car safe.
+        if self.engine is not None and self.engine.running:
+            self._calls.append(Call("physics", "hold", instance=self.p.physics, tag="physics"))
+        if self.store is not None:
+            self.store.close()
+        return []
+
+    def status_detail(self) -> dict[str, Any]:
+        detail: dict[str, Any] = {"protocol": self.p.protocol, "results_dir": self.p.results_dir}
+        if self.engine is not None and self.store is not None:
+            step = self.engine.current
+            detail.update(
+                session=self.engine.session,
+                participant=self.engine.participant,
+                status=self.engine.status,
+                phase=step.name if step else "",
+                folder=str(self.store.folder),
+                ssq_completed=len(self.engine.completed),
+                failures=dict(self._failures),
+            )
+        return detail
+
+
+def _int(args: dict[str, Any], name: str) -> int:
+    value = args.get(name)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ControlError(f"{name} must be a whole number, got {value!r}")
+    return value
