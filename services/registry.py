@@ -15,6 +15,7 @@ SERVICES: dict[str, str] = {
     "input": "drivesim.services.input.service:InputService",
     "cueing": "drivesim.services.cueing.service:CueingService",
     "recorder": "drivesim.services.recorder.service:RecorderService",
+    "experiment": "drivesim.services.experiment.service:ExperimentService",
 }
 
 
