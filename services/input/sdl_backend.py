@@ -30,7 +30,7 @@ def sdl() -> Any:
     global _sdl
     if _sdl is not None:
         return _sdl
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ["SDL_VIDEODRIVER"] = "dummy"  # never a window, even where a display exists
     import warnings
 
     with warnings.catch_warnings():
