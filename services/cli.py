@@ -33,6 +33,7 @@ from drivesim.common.version import VERSION
 EXTENSIONS: list[str] = [
     "drivesim.services.input.calibrate",
     "drivesim.services.recorder.cli",
+    "drivesim.services.experiment.console",
 ]
 
 
