@@ -1,0 +1,133 @@
+"""The file layer without processes: sequence tracking, salvage after a write fault, recovery of a
+file cut at any byte, and the export helpers. Every file is read back with the official reader."""
+
+from __future__ import annotations
+
+import msgpack
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Channel
+
+from drivesim.common.messages import Controls, GearSelector, encode
+from drivesim.common.topics import topic
+from drivesim.services.recorder.export import csv_name, decode_payload, flatten, jsonable
+from drivesim.services.recorder.mcapfile import RecordingFile, SeqTracker, read_seq
+from drivesim.services.recorder.recover import RecoverError, default_output, recover
+from drivesim.services.recorder.summary import summarize
+
+KEY = "drivesim/lab/input/controls"
+ODD_KEY = "drivesim/lab/lab/blob"
+
+
+def _controls(seq: int) -> bytes:
+    msg = Controls(
+        steering_wheel_angle=0.1,
+        throttle=0.2,
+        brake=0.0,
+        throttle_raw=0.2,
+        brake_raw=0.0,
+        gear_selector=GearSelector.DRIVE,
+    )
+    msg.seq = seq
+    return encode(msg)
+
+
+def _write(path, n: int, flush_every: int = 50, close: bool = True) -> RecordingFile:
+    f = RecordingFile(path, chunk_size=4096)
+    f.add_metadata("drivesim.session", {"rig": "lab", "n": n})
+    ch = f.channel(KEY, "application/msgpack;drivesim.Controls.v1", topic("controls"), "lab")
+    odd = f.channel(ODD_KEY, "zenoh/bytes", None, "lab")
+    for i in range(n):
+        f.add(ch, 1_000_000_000 + i * 1_000_000, 999_000_000 + i * 1_000_000, _controls(i))
+        if i % 100 == 0:
+            f.add(odd, 1_000_000_000 + i * 1_000_000, 0, b"\xc1" + bytes([i % 256]))  # 0xc1: never valid msgpack
+        if i % flush_every == flush_every - 1:
+            f.flush()
+    if close:
+        f.close()
+    return f
+
+
+def _seqs(path) -> list[int]:
+    with path.open("rb") as fh:
+        return [msgpack.unpackb(m.data)["seq"] for _s, _c, m in make_reader(fh).iter_messages(topics=[KEY])]
+
+
+def test_read_seq_and_tracker() -> None:
+    assert read_seq(_controls(41)) == 41
+    assert read_seq(b"\xc1garbage") is None and read_seq(msgpack.packb([1, 2])) is None
+    assert read_seq(msgpack.packb({"seq": True})) is None
+    t = SeqTracker()
+    for s in [5, 6, 9, 10, 0, 1, None]:
+        t.see(s)
+    assert (t.first_seq, t.lost, t.gaps, t.restarts, t.no_seq, t.received) == (5, 2, 1, 1, 1, 7)
+
+
+def test_clean_close_renames_and_keeps_schema_and_raw_bytes(tmp_path) -> None:
+    path = tmp_path / "a.mcap"
+    f = _write(path, 500)
+    assert path.exists() and not f.part_path.exists()
+    assert _seqs(path) == list(range(500))
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        odd = [(s, c, m) for s, c, m in reader.iter_messages(topics=[ODD_KEY])]
+        assert [m.data for _s, _c, m in odd] == [b"\xc1" + bytes([i % 256]) for i in range(0, 500, 100)]
+        assert odd[0][0] is None and odd[0][1].message_encoding == "zenoh/bytes"
+    s = summarize(path)
+    assert s.channels[KEY].messages == 500 and s.lost == 0 and s.channels[KEY].schema == "drivesim.Controls.v1"
+
+
+def test_salvage_after_a_fault_leaves_a_valid_file_ending_at_the_last_complete_record(tmp_path) -> None:
+    path = tmp_path / "b.mcap"
+    f = _write(path, 1000, close=False)
+    f.sink.write(b"\x06" + b"\xff" * 40)  # half a record, as a write cut short by ENOSPC leaves
+    f.sink.good -= 41  # the sink marks good only after a whole write; undo for this simulated partial one
+    kept = f.salvage()
+    assert kept == path and not f.part_path.exists()
+    seqs = _seqs(path)
+    assert seqs == list(range(len(seqs))) and len(seqs) == 1000  # everything flushed before the fault
+
+
+def test_recover_a_file_cut_at_any_byte(tmp_path) -> None:
+    step = 997  # prime: the cuts land everywhere inside records
+    whole = tmp_path / "whole.mcap"
+    _write(whole, 2000, flush_every=100)
+    data = whole.read_bytes()
+    previous = -1
+    for cut in range(400, len(data), step):
+        part = tmp_path / f"cut{cut}.mcap.part"
+        part.write_bytes(data[:cut])
+        report = recover(part)
+        assert report.output == tmp_path / f"cut{cut}.mcap"
+        seqs = _seqs(report.output)
+        assert seqs == list(range(len(seqs))), cut  # a prefix, never a hole
+        assert len(seqs) >= previous  # more bytes never give fewer messages
+        previous = len(seqs)
+    assert previous >= 1900  # the last cut loses at most the open chunk
+    # A complete file recovers to the same messages.
+    again = recover(whole)
+    assert again.was_complete and _seqs(again.output) == list(range(2000))
+    assert default_output(whole) == again.output == tmp_path / "whole.recovered.mcap"
+
+
+def test_recover_refuses_what_is_not_mcap(tmp_path) -> None:
+    bad = tmp_path / "x.mcap.part"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(RecoverError, match="not an MCAP"):
+        recover(bad)
+
+
+def test_export_helpers() -> None:
+    assert flatten({"a": {"b": 1, "c": [2, 3]}, "d": [], "e": None}) == {
+        "a.b": 1,
+        "a.c.0": 2,
+        "a.c.1": 3,
+        "d": "",
+        "e": "",
+    }
+    assert csv_name("drivesim/lab/cueing/study/command") == "cueing.study.command.csv"
+    assert jsonable({1: b"\x00", "f": float("nan")}) == {"1": "AA==", "f": None}
+
+    ch = Channel(id=1, topic=KEY, message_encoding="msgpack", schema_id=0, metadata={})
+    assert decode_payload(ch, msgpack.packb({"x": 1})) == {"x": 1}
+    assert decode_payload(ch, b"\xc1") == {"raw_base64": "wQ=="}
