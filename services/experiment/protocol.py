@@ -23,6 +23,7 @@ file, the line and the key: ``study.toml:14: phase[1].laps: expected a whole num
 from __future__ import annotations
 
 import hashlib
+import re
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -185,7 +186,8 @@ def parse_protocol(text: str, source: str = "<string>") -> Protocol:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        line = getattr(exc, "lineno", None)
+        m = re.search(r"line (\d+)", str(exc))
+        line = int(m.group(1)) if m else None
         raise ConfigError(f"not valid TOML: {exc}", "", source, line) from None
     loc = _Locator(text, source)
 
@@ -244,10 +246,10 @@ def parse_protocol(text: str, source: str = "<string>") -> Protocol:
         car_default, platform_default = _DEFAULT_MODES[kind]
         car = _choice(ph.get("car", car_default), MODES, sub_fail("car"))
         platform = _choice(ph.get("platform", platform_default), MODES, sub_fail("platform"))
-        if platform == "drive" and car != "drive":
-            raise fail("the platform can only drive while the car drives", "platform")
         if kind == "drive" and car != "drive":
             raise fail("a drive phase drives the car", "car")
+        if platform == "drive" and car != "drive":
+            raise fail("the platform can only drive while the car drives", "platform")
         if kind == "post_exposure" and platform != "park":
             raise fail("after exposure the participant leaves: the platform must park", "platform")
         if kind != "drive":
