@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 from drivesim.common.bus import Bus, Counters, Publisher, Received, Subscriber, Waker
-from drivesim.common.clock import Clock
+from drivesim.common.clock import Clock, ManualClock
 from drivesim.common.config import ConfigError, Params
 from drivesim.common.messages import (
     ControlReply,
@@ -146,6 +146,7 @@ class Core:
 
     service: ClassVar[str] = ""
     params_type: ClassVar[type[Params]] = Params
+    watch_services: ClassVar[tuple[str, ...]] = ()  # liveliness of these reaches alive_changed()
 
     def __init__(self, params: Params, instance: str = "main") -> None:
         self.params = params
@@ -178,6 +179,9 @@ class Core:
     def take_outputs(self) -> list[tuple[str, Message]]:
         """Messages produced by control operations, published right after them."""
         return []
+
+    def alive_changed(self, service: str, instance: str, alive: bool, now_ns: int) -> None:
+        """A watched service instance appeared or vanished (its liveliness token); before a step."""
 
     def take_calls(self) -> list[Call]:
         """Control queries to other services, asked for by start, step, control or stop. The shell
@@ -232,6 +236,7 @@ class ServiceShell:
         self._pubs: dict[str, Publisher[Any]] = {}
         self._has_triggers = False
         self._consecutive_errors = 0
+        self._alive_events: list[tuple[str, str, bool]] = []
         self._calls: queue.Queue[Call | None] = queue.Queue()
         self._calls_in_flight = 0
         self._call_results: list[CallResult] = []
@@ -252,7 +257,16 @@ class ServiceShell:
         self._params_pub = self.bus.publisher("params", service=self.service, instance=self.instance)
         self.bus.queryable("status", self._on_status, service=self.service, instance=self.instance)
         self.bus.queryable("control", self._on_control, service=self.service, instance=self.instance)
+        if self.core.watch_services:
+            self._has_triggers = True  # a vanished instance must be handled at once
+            self.bus.watch_alive(self._on_alive)
         self.bus.declare_alive(self.service, self.instance)
+
+    def _on_alive(self, service: str, instance: str, alive: bool) -> None:
+        if service in self.core.watch_services:
+            with self._pending_lock:
+                self._alive_events.append((service, instance, alive))
+            self.waker.poke()
 
     # -- queryables (Zenoh threads) -------------------------------------
 
@@ -401,6 +415,10 @@ class ServiceShell:
     def _run_controls(self, now_ns: int) -> None:
         with self._pending_lock:
             pending, self._pending = self._pending, []
+        with self._pending_lock:
+            alive, self._alive_events = self._alive_events, []
+        for service, instance, is_alive in alive:
+            self.core.alive_changed(service, instance, is_alive, now_ns)
         for p in pending:
             p.future.set_result(self._handle(p.request, now_ns))
         if pending:
@@ -427,10 +445,14 @@ class ServiceShell:
             now = self.clock.now_ns()
             wake = self.core.next_wakeup_ns(now)
             timeout_ns = 100_000_000 if wake is None else min(max(wake - now, 0), 100_000_000)
-            if self._has_triggers or self._pending or self._calls_busy():
-                seen = self.waker.wait(seen, timeout_ns / 1e9) if timeout_ns > 0 else self.waker.version
-            elif timeout_ns > 0:
-                self.clock.sleep_until(now + timeout_ns)
+            busy = self._has_triggers or self._pending or self._calls_busy()
+            if timeout_ns <= 0:
+                seen = self.waker.version
+            elif isinstance(self.clock, ManualClock) and not busy:
+                self.clock.sleep_until(now + timeout_ns)  # lockstep: jump to the deadline
+            else:
+                # Wait for the deadline, but wake at once for a control request or a trigger.
+                seen = self.waker.wait(seen, timeout_ns / 1e9)
             if self._stop.is_set():
                 break
             now = self.clock.now_ns()

@@ -34,6 +34,7 @@ EXTENSIONS: list[str] = [
     "drivesim.services.input.calibrate",
     "drivesim.services.recorder.cli",
     "drivesim.services.experiment.console",
+    "drivesim.services.platform.cli",
 ]
 
 

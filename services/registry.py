@@ -12,6 +12,8 @@ from drivesim.common.runtime import Core
 
 SERVICES: dict[str, str] = {
     "physics": "drivesim.services.physics.service:PhysicsService",
+    "platform": "drivesim.services.platform.service:PlatformService",
+    "emulator": "drivesim.services.platform.emulator_service:EmulatorService",
     "input": "drivesim.services.input.service:InputService",
     "cueing": "drivesim.services.cueing.service:CueingService",
     "recorder": "drivesim.services.recorder.service:RecorderService",

@@ -30,6 +30,7 @@ class PlatformCommand(Message):
 class PlatformMode(enum.Enum):
     SILENT = "silent"
     ARMING = "arming"
+    SOFT_START = "soft_start"
     ACTIVE = "active"
     PARKING = "parking"
     PARKED = "parked"
@@ -49,8 +50,12 @@ class PlatformState(Message):
     motor_feedback: tuple[int, int, int] = doc("SMC3 measured positions, counts 0..1023")
     faults: list[str] = doc("latched faults, empty when healthy")
     active_source: str = doc("cueing instance the platform follows", default="")
+    active_term: int = doc("control term: increases at every switch of cueing instance", default=0)
+    crossfade: float = doc("progress of a cueing switch, 0..1 (1: settled on active_source)", default=1.0)
     write_stamp_ns: int = doc("wall clock when the bytes were written to the serial line, ns (0: none)")
     command_frame: int = doc("frame of the command these targets came from (-1: none)", default=-1)
+    link_ok: bool = doc("the serial link to the controller is open", default=True)
+    rejected: dict[str, int] = doc("commands refused by the safety gate, by reason", default_factory=dict)
 
 
 @message_type

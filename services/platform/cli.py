@@ -1,0 +1,94 @@
+"""Platform commands: `drivesim platform arm|disarm|estop|reset|state|tune|emulate`, and
+`drivesim cueing use NAME` (which cueing instance the platform follows)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from drivesim.common.messages import ControlRequest
+
+
+def _ask(args: argparse.Namespace, op: str, op_args: dict[str, Any]) -> int:
+    from drivesim.services.cli import tool_bus
+
+    with tool_bus(args) as bus:
+        res = bus.query(
+            "control",
+            ControlRequest(op=op, args=op_args, origin="drivesim platform"),
+            service="platform",
+            instance=args.instance,
+        )
+    if not res.replies:
+        print(f"no answer from platform/{args.instance} (is it running?) {res.errors or ''}", file=sys.stderr)
+        return 1
+    reply = res.replies[0][1]
+    if not reply.ok:
+        print(f"refused: {reply.error}", file=sys.stderr)
+        return 1
+    print(json.dumps(reply.result, indent=2, sort_keys=True))
+    return 0
+
+
+def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -> None:
+    p = sub.add_parser("platform", help="operate the motion platform (arm, park, e-stop, tune, emulate)")
+    ops = p.add_subparsers(dest="platform_command", metavar="ACTION", required=True)
+    for name, help_text in (
+        ("arm", "arm: motion starts after 1 s of a steady, valid command stream, with a soft start"),
+        ("disarm", "park the seat at a rate below perception"),
+        ("estop", "controlled stop, latched until reset (a real rig also needs a hardwired e-stop)"),
+        ("reset", "clear a latched fault or e-stop (then arm again)"),
+        ("state", "mode, followed cueing instance and control term"),
+    ):
+        q = ops.add_parser(name, help=help_text)
+        q.add_argument("--instance", default="main", help="platform instance (default main)")
+        rig_options(q)
+        q.set_defaults(func=lambda a, op=name: _ask(a, op, {}))
+
+    q = ops.add_parser("tune", help="write servo tuning to the SMC3 firmware (seat must be still)")
+    q.add_argument("--instance", default="main")
+    q.add_argument("--motors", default="1,2,3", help="which motors, e.g. 1,2 (default all)")
+    for key in ("kp", "ki", "kd"):
+        q.add_argument(f"--{key}", type=float, help=f"PID {key[1].upper()} gain")
+    for key, what in (
+        ("ks", "PID divider"), ("pwm-min", "minimum PWM"), ("pwm-max", "maximum PWM"),
+        ("cutoff-min", "feedback cut-off margin, counts"), ("clip-min", "target clip margin, counts"),
+        ("dead-zone", "dead zone, counts"), ("pwm-rev", "reverse PWM"),
+    ):  # fmt: skip
+        q.add_argument(f"--{key}", type=int, help=what)
+    q.add_argument("--save", action="store_true", help="store in the controller's EEPROM")
+    rig_options(q)
+    q.set_defaults(func=_tune)
+
+    q = ops.add_parser("emulate", help="run an SMC3 emulator on a pseudo-terminal (for tests and demos)")
+    q.add_argument("rest", nargs=argparse.REMAINDER, help="options for the emulator; see 'emulate -- --help'")
+    q.set_defaults(func=_emulate)
+
+    c = sub.add_parser("cueing", help="choose which cueing instance the platform follows")
+    cops = c.add_subparsers(dest="cueing_command", metavar="ACTION", required=True)
+    u = cops.add_parser("use", help="switch the platform to cueing instance NAME (bumpless crossfade)")
+    u.add_argument("name", help="cueing instance name, e.g. study or classical")
+    u.add_argument("--platform", dest="instance", default="main", help="platform instance (default main)")
+    rig_options(u)
+    u.set_defaults(func=lambda a: _ask(a, "use", {"instance": a.name}))
+
+
+def _tune(args: argparse.Namespace) -> int:
+    values: dict[str, Any] = {}
+    for key in ("kp", "ki", "kd", "ks", "pwm_min", "pwm_max", "cutoff_min", "clip_min", "dead_zone", "pwm_rev"):
+        v = getattr(args, key)
+        if v is not None:
+            values[key] = v
+    values["motors"] = [int(m) for m in args.motors.split(",") if m.strip()]
+    values["save"] = args.save
+    return _ask(args, "tune", values)
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    from drivesim.services.platform.emulator import main
+
+    rest = [a for a in args.rest if a != "--"]
+    return main(rest)

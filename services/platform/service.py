@@ -1,0 +1,467 @@
+"""The platform actuator service: the bus and the serial port around :class:`PlatformCore`.
+
+It follows one cueing instance at a time (``active``). Commands from every instance arrive on
+``cueing/*/command``; only the active one (or, during a switch, a crossfade from the outgoing
+to the incoming one) reaches the safety core, which limits it and turns it into SMC3 bytes that
+are written at once. The core's own watchdog parks the seat when commands stop.
+
+Switching (hot-swap): ``use`` {instance} crossfades over ``crossfade_s`` from the current
+instance's pose to the new one's, under the envelope's limits, and raises the control term.
+Failover: if the active instance's liveliness token vanishes, or it misses
+``failover_missed_frames`` physics frames, the platform switches to ``standby`` when that
+instance is live, else lets the watchdog park. An instance that comes back never takes control
+by itself: only ``use`` or a failover changes who is followed (the platform is the one
+authority; its term is in every state message).
+
+Control operations: ``arm``, ``disarm``, ``estop``, ``reset``, ``use`` {instance}, ``tune``.
+SIGUSR1 is a local e-stop on the box (no network needed).
+
+**A real rig needs a hardwired emergency stop that cuts motor power.** This service's e-stop is
+a controlled stop in software. Stock SMC3 firmware holds its last target for 15 s and never
+parks by itself: if this process dies, the seat stays where it was last sent.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivesim.common.config import ConfigError, Params, param
+from drivesim.common.messages import Message, PlatformCommand, PlatformEvent, PlatformMode
+from drivesim.common.messages import PlatformState as PlatformStateMsg
+from drivesim.common.messages import Pose as PoseMsg
+from drivesim.common.runtime import ControlError, Core, Inbox, Input, Output
+from drivesim.services.platform import smc3
+from drivesim.services.platform.core import CoreConfig, Mode, PlatformCore, PlatformState
+from drivesim.services.platform.envelope import EnvelopeConfigError, EnvelopeLimits, PoseCommand
+from drivesim.services.platform.kinematics import KinematicsConfig, KinematicsConfigError, Pose
+from drivesim.services.platform.serial_link import BAUDRATE, SerialLink
+
+log = logging.getLogger("drivesim.platform")
+
+DEFAULT_PORT = "/tmp/drivesim-smc3"  # where the embedded default's emulator links its pty
+STOP_PARK_BUDGET_NS = 900_000_000
+_MODE = {m.value: PlatformMode(m.value) for m in Mode}
+
+
+@dataclass
+class PlatformParams(Params):
+    serial_port: str = param(DEFAULT_PORT, "serial device of the SMC3 controller (or the emulator's link)", live=False)
+    baudrate: int = param(BAUDRATE, "serial speed", live=False)
+    frame_rate_hz: float = param(
+        90.0, "physics frame rate the platform serves; writes are spaced at least 0.8 periods apart",
+        unit="Hz", min=20.0, max=1000.0, live=False,
+    )  # fmt: skip
+    tick_hz: float = param(200.0, "own tick rate for the watchdog, parking and feedback polls", unit="Hz",
+                           min=200.0, max=2000.0, live=False)  # fmt: skip
+    watchdog_ms: float = param(100.0, "no valid command for this long: park", unit="ms", min=20.0, max=200.0,
+                               live=False)  # fmt: skip
+    active: str = param("study", "cueing instance followed at start")
+    standby: str = param("", "cueing instance to fail over to ('' = park instead)")
+    crossfade_s: float = param(1.0, "duration of a switch between cueing instances", unit="s", min=0.0, max=10.0)
+    failover_missed_frames: int = param(5, "physics frames without a command from the active instance "
+                                        "before failing over", min=1, max=50)  # fmt: skip
+    state_rate_hz: float = param(50.0, "platform state rate when no command arrives", unit="Hz", min=1.0, max=200.0)
+    limits: dict[str, Any] = field(
+        default_factory=dict,
+        metadata={"doc": "envelope limits, only ever narrower than the H3 mechanics", "live": False},
+    )
+    kinematics: dict[str, Any] = field(
+        default_factory=dict, metadata={"doc": "geometry and per-motor calibration", "live": False}
+    )
+
+    def check(self) -> None:
+        core_config(self)  # raises ConfigError for bad limits or geometry
+
+    def core_config(self) -> CoreConfig:
+        return core_config(self)
+
+
+def core_config(p: PlatformParams) -> CoreConfig:
+    # The envelope's per-frame bounds are computed for the shortest write spacing: 0.8 of a
+    # physics period leaves room for arrival jitter, so a 90 Hz stream is written frame by frame.
+    limits = {"frame_period_s": max(0.001, min(0.05, 0.8 / p.frame_rate_hz)), **p.limits}
+    try:
+        return CoreConfig(
+            limits=EnvelopeLimits.from_mapping(limits),
+            kinematics=KinematicsConfig.from_mapping(p.kinematics),
+            watchdog_timeout_s=p.watchdog_ms / 1000.0,
+        )
+    except (EnvelopeConfigError, KinematicsConfigError, TypeError) as exc:
+        raise ConfigError(str(exc), "limits" if isinstance(exc, EnvelopeConfigError) else "kinematics") from None
+
+
+def _pose_msg(p: Pose | None) -> PoseMsg:
+    if p is None:
+        return PoseMsg(pitch=0.0, roll=0.0, yaw=0.0)
+    return PoseMsg(pitch=p[0], roll=p[1], yaw=p[2])
+
+
+@dataclass
+class _Source:
+    """What the platform knows of one cueing instance."""
+
+    pose: Pose | None = None
+    frame: int = -1
+    recv_ns: int = 0
+    alive: bool = True
+
+
+class PlatformService(Core):
+    service = "platform"
+    params_type = PlatformParams
+    watch_services = ("cueing",)
+
+    def __init__(self, params: Params, instance: str = "main") -> None:
+        super().__init__(params, instance)
+        p = self.p
+        self.config = p.core_config()
+        self.core: PlatformCore | None = None
+        self.link = SerialLink(p.serial_port, baudrate=p.baudrate, timeout_s=0.0)
+        self._tick_ns = round(1e9 / p.tick_hz)
+        self._next_tick = 0
+        self._state_period_ns = round(1e9 / p.state_rate_hz)
+        self._next_state_ns = 0
+        self.sources: dict[str, _Source] = {}
+        self.active = p.active
+        self.term = 0
+        self._fade_from: str | None = None
+        self._fade_start_ns = 0
+        self._last_command_frame = -1
+        self._now_ns = 0
+        self._latest_physics_frame = -1
+        self._link_was_ok = False
+        self._estop_requested = threading.Event()
+        self._last_pose: Pose | None = None
+        self._out: list[tuple[str, Message]] = []
+
+    @property
+    def p(self) -> PlatformParams:
+        assert isinstance(self.params, PlatformParams)
+        return self.params
+
+    def inputs(self) -> dict[str, Input]:
+        return {
+            "commands": Input("platform_command", mode="queue", trigger=True),
+            "vehicle": Input("vehicle_state", mode="latest"),
+        }
+
+    def outputs(self) -> dict[str, Output]:
+        return {"state": Output("platform_state"), "events": Output("platform_events")}
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self, now_ns: int) -> list[tuple[str, Message]]:
+        self.core = PlatformCore(self.config, now_ns)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGUSR1, lambda *_: self._estop_requested.set())
+        if self.link.open():
+            self._link_was_ok = True
+            log.info("serial port %s open", self.p.serial_port)
+        else:
+            # Not yet there at boot (the box is still powering up, or the emulator starting):
+            # no motion is possible and arming is refused, but nothing to latch either.
+            log.warning("serial port %s: %s; retrying", self.p.serial_port, self.link.fault)
+            self.core.link_ok = False
+            self.last_error = f"serial: {self.link.fault}"
+        self._next_tick = now_ns
+        return self._drain_transitions(self.core.step(now_ns, None))
+
+    def stop(self, now_ns: int) -> list[tuple[str, Message]]:
+        # Stock firmware would hold the last target: park before letting go. No more commands
+        # are taken, so the core's watchdog parks at its fast rate (≤ 10°/s). This loop runs in
+        # real time on purpose (the seat moves in real time); it is bounded so the launcher's
+        # 2 s stop holds — a seat still tilted then stays there, as the docs warn.
+        out: list[tuple[str, Message]] = []
+        core = self.core
+        if core is not None and core.mode in (Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING):
+            deadline = time.monotonic_ns() + STOP_PARK_BUDGET_NS
+            while core.mode in (Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING) and time.monotonic_ns() < deadline:
+                time.sleep(self._tick_ns / 1e9)
+                out.extend(self._tick(time.monotonic_ns(), None))
+            if core.mode is not Mode.PARKED:
+                log.warning("stopped before the seat was parked (mode %s)", core.mode.value)
+        self.link.close()
+        return out
+
+    def next_wakeup_ns(self, now_ns: int) -> int | None:
+        return self._next_tick
+
+    # -- the step ----------------------------------------------------------------------------
+
+    def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
+        assert self.core is not None
+        vehicle = inbox.latest("vehicle")
+        if vehicle is not None:
+            self._latest_physics_frame = max(self._latest_physics_frame, vehicle.msg.frame)
+        self._now_ns = now_ns
+        for item in inbox.queued("commands"):
+            msg: PlatformCommand = item.msg
+            src = self.sources.setdefault(msg.instance, _Source())
+            if msg.frame <= src.frame:
+                self.counters.add("commands_out_of_order")
+                continue
+            src.pose = Pose(msg.pose.pitch, msg.pose.roll, msg.pose.yaw)
+            src.frame, src.recv_ns, src.alive = msg.frame, item.recv_ns, True
+            self._latest_physics_frame = max(self._latest_physics_frame, msg.frame)
+        self._check_failover(now_ns)
+        # A frame the seat has not had yet from the instance we follow (also right after a
+        # switch: the standby's buffered frame goes out at once, so no frame is skipped).
+        active = self.sources.get(self.active)
+        command = None
+        if active is not None and active.frame > self._last_command_frame:
+            command = self._blended_command(now_ns)
+            if command is not None:
+                self._last_command_frame = command.seq
+        out = self._tick(now_ns, command)
+        if now_ns >= self._next_tick:
+            self._next_tick = now_ns + self._tick_ns
+        return out
+
+    def alive_changed(self, service: str, instance: str, alive: bool, now_ns: int) -> None:
+        if service != "cueing":
+            return
+        src = self.sources.setdefault(instance, _Source())
+        src.alive = alive
+        if not alive and instance == self.active:
+            self._failover(now_ns, f"cueing/{instance} vanished")
+
+    def _tick(self, now_ns: int, command: PoseCommand | None) -> list[tuple[str, Message]]:
+        core = self.core
+        assert core is not None
+        if self._estop_requested.is_set():
+            self._estop_requested.clear()
+            core.estop(now_ns)
+            log.warning("local e-stop (SIGUSR1)")
+        self._service_link(now_ns)
+        data = self.link.read() if self.link.is_open else b""
+        if data:
+            core.feed_serial(now_ns, data)
+        result = core.step(now_ns, command)
+        write_ns = 0
+        if result.serial is not None and self.link.is_open:
+            if self.link.write(result.serial):
+                write_ns = time.time_ns()  # the wall clock the bytes went out (a real write, so not injected)
+                self.counters.add("serial_writes")
+            else:
+                self._lost_link(now_ns)
+        out = self._drain_transitions(result)
+        if command is not None or write_ns or now_ns >= self._next_state_ns:
+            out.append(("state", self._state_msg(result.state, command, write_ns)))
+            self._next_state_ns = now_ns + self._state_period_ns
+        return out
+
+    def _service_link(self, now_ns: int) -> None:
+        core = self.core
+        assert core is not None
+        if self.link.is_open:
+            return
+        if self._link_was_ok:
+            self._lost_link(now_ns)
+        if self.link.reconnect():
+            self._link_was_ok = True
+            self.last_error = ""
+            core.link_restored(now_ns)
+            log.warning("serial port %s reopened; re-arm needed before any motion", self.p.serial_port)
+
+    def _lost_link(self, now_ns: int) -> None:
+        core = self.core
+        assert core is not None
+        self._link_was_ok = False
+        detail = str(self.link.fault)
+        self.last_error = f"serial: {detail}"
+        self.counters.add("serial_faults")
+        core.link_fault(now_ns, detail)
+        log.error("serial link lost: %s", detail)
+
+    # -- selection, crossfade, failover --------------------------------------------------------
+
+    def _blended_command(self, now_ns: int) -> PoseCommand | None:
+        src = self.sources.get(self.active)
+        if src is None or src.pose is None:
+            return None
+        pose = src.pose
+        old = self.sources.get(self._fade_from) if self._fade_from else None
+        w = self._fade_weight(now_ns)
+        if old is not None and old.pose is not None and w < 1.0:
+            pose = Pose(*(a + w * (b - a) for a, b in zip(old.pose, src.pose, strict=True)))
+        elif w >= 1.0:
+            self._fade_from = None
+        self._last_pose = pose
+        # The gate checks age against our own receive time (never another host's clock).
+        return PoseCommand(src.frame, src.recv_ns, pose[0], pose[1], pose[2])
+
+    def _fade_weight(self, now_ns: int) -> float:
+        if self._fade_from is None or self.p.crossfade_s <= 0.0:
+            return 1.0
+        return min(1.0, (now_ns - self._fade_start_ns) / (self.p.crossfade_s * 1e9))
+
+    def switch_to(self, instance: str, now_ns: int, reason: str) -> None:
+        if instance == self.active and self._fade_from is None:
+            return
+        outgoing = self.sources.get(self.active)
+        self._fade_from = self.active if outgoing is not None and outgoing.alive and outgoing.pose else None
+        self._fade_start_ns = now_ns
+        self.active = instance
+        self.term += 1
+        self.counters.add("switches")
+        log.info("following cueing/%s (term %d): %s", instance, self.term, reason)
+        self._out.append(
+            (
+                "events",
+                PlatformEvent(
+                    from_mode=self._mode(),
+                    to_mode=self._mode(),
+                    reason="cueing_switch",
+                    detail=f"{reason}; now cueing/{instance}, term {self.term}",
+                ),
+            )
+        )
+
+    def _check_failover(self, now_ns: int) -> None:
+        src = self.sources.get(self.active)
+        if src is None or src.frame < 0:
+            return
+        if self._latest_physics_frame - src.frame >= self.p.failover_missed_frames:
+            self._failover(now_ns, f"cueing/{self.active} missed {self._latest_physics_frame - src.frame} frames")
+
+    def _failover(self, now_ns: int, why: str) -> None:
+        standby = self.p.standby
+        cand = self.sources.get(standby) if standby else None
+        self.counters.add("failovers")
+        if standby and standby != self.active and cand is not None and cand.alive and cand.pose is not None:
+            # Fade from where the seat is heading, not from the dead instance.
+            dead = self.sources.get(self.active)
+            if dead is not None and self._last_pose is not None:
+                dead.pose = self._last_pose
+            self.switch_to(standby, now_ns, f"failover: {why}")
+        else:
+            self.last_error = f"{why}; no live standby, the watchdog parks"
+            self._out.append(
+                (
+                    "events",
+                    PlatformEvent(from_mode=self._mode(), to_mode=self._mode(), reason="cueing_lost", detail=why),
+                )
+            )
+            # Forget its last frame so the check does not fire every step; the watchdog parks.
+            if self.active in self.sources:
+                self.sources[self.active].frame = self._latest_physics_frame
+
+    def _mode(self) -> PlatformMode:
+        return _MODE[self.core.mode.value] if self.core else PlatformMode.SILENT
+
+    # -- messages --------------------------------------------------------------------------------
+
+    def take_outputs(self) -> list[tuple[str, Message]]:
+        out, self._out = self._out, []
+        return out
+
+    def _drain_transitions(self, result: Any) -> list[tuple[str, Message]]:
+        out, self._out = self._out, []
+        for t in result.transitions:
+            if t.old is None:
+                continue
+            out.append(
+                (
+                    "events",
+                    PlatformEvent(
+                        from_mode=_MODE[t.old.value], to_mode=_MODE[t.new.value], reason=t.reason.value, detail=t.detail
+                    ),
+                )
+            )
+            log.info("mode %s -> %s (%s) %s", t.old.value, t.new.value, t.reason.value, t.detail)
+        return out
+
+    def _state_msg(self, s: PlatformState, command: PoseCommand | None, write_ns: int) -> PlatformStateMsg:
+        feedback = tuple(round(v) if v is not None else -1 for v in s.motor_feedback)
+        return PlatformStateMsg(
+            frame=command.seq if command is not None else self._latest_physics_frame,
+            mode=_MODE[s.mode.value],
+            commanded=_pose_msg(s.commanded_pose),
+            limited=_pose_msg(s.limited_pose),
+            delivered=_pose_msg(s.delivered_pose),
+            motor_targets=s.motor_targets or (-1, -1, -1),
+            motor_feedback=(feedback[0], feedback[1], feedback[2]),
+            faults=[f.value for f in s.faults],
+            active_source=self.active,
+            active_term=self.term,
+            crossfade=self._fade_weight(s.time_ns),
+            write_stamp_ns=write_ns,
+            command_frame=command.seq if command is not None and write_ns else -1,
+            link_ok=s.link_ok,
+            rejected={r.value: n for r, n in s.rejected.items() if n},
+        )
+
+    # -- control ---------------------------------------------------------------------------------
+
+    def control(self, op: str, args: dict[str, Any], now_ns: int) -> dict[str, Any]:
+        core = self.core
+        assert core is not None
+        # The transitions these cause are published with the next tick (within 1/tick_hz).
+        if op in ("arm", "disarm", "reset"):
+            refusal = getattr(core, op)(now_ns)
+            if refusal is not None:
+                raise ControlError(f"{op} refused: {refusal.value}")
+            return {"mode": core.mode.value}
+        if op == "estop":
+            core.estop(now_ns)
+            return {"mode": core.mode.value}
+        if op == "use":
+            instance = str(args.get("instance", ""))
+            src = self.sources.get(instance)
+            if src is None or src.pose is None or not src.alive:
+                raise ControlError(f"cueing/{instance} is not publishing; start it before switching to it")
+            if now_ns - src.recv_ns > 500_000_000:
+                raise ControlError(f"cueing/{instance} has been silent for {(now_ns - src.recv_ns) / 1e9:.1f} s")
+            self.switch_to(instance, now_ns, "operator request")
+            return {"active": self.active, "term": self.term}
+        if op == "tune":
+            return self._tune(args)
+        if op == "state":
+            return {"mode": core.mode.value, "active": self.active, "term": self.term}
+        raise ControlError(f"unknown operation {op!r}; platform knows arm, disarm, estop, reset, use, tune, state")
+
+    def _tune(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Write PID gains, PWM limits, clip/cutoff and dead zone to the firmware (and save them)."""
+        core = self.core
+        assert core is not None
+        if core.mode in (Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING):
+            raise ControlError("tune only while the seat is still (silent, parked, fault or e-stop)")
+        values = dict(args)
+        motors = values.pop("motors", [1, 2, 3])
+        save = bool(values.pop("save", False))
+        if not isinstance(motors, list) or not all(m in (1, 2, 3) for m in motors):
+            raise ControlError("motors must be a list of 1, 2, 3")
+        try:
+            tuning = smc3.MotorTuning(**values)
+        except (TypeError, ValueError) as exc:
+            raise ControlError(f"bad tuning: {exc}") from None
+        frames = b"".join(smc3.encode_tuning(m, tuning) for m in motors)
+        if save:
+            frames += smc3.SAVE_EEPROM
+        if not self.link.is_open or not self.link.write(frames):
+            raise ControlError("the serial link is down")
+        fields = tuning.__dataclass_fields__
+        return {"motors": motors, "saved": save, "sent": {k: getattr(tuning, k) for k in fields}}
+
+    def params_changed(self, changed: dict[str, Any]) -> None:
+        if "active" in changed:
+            self.switch_to(self.p.active, self._now_ns, "params.set active")
+        self._state_period_ns = round(1e9 / self.p.state_rate_hz)
+
+    def status_detail(self) -> dict[str, Any]:
+        core = self.core
+        return {
+            "mode": core.mode.value if core else "starting",
+            "active": self.active,
+            "term": self.term,
+            "standby": self.p.standby,
+            "link_ok": self.link.is_open,
+            "sources": {k: {"frame": v.frame, "alive": v.alive} for k, v in self.sources.items()},
+            "frames_sent": core.frames_sent if core else 0,
+            "limits": self.config.limits.fingerprint(),
+        }

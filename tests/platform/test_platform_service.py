@@ -1,0 +1,175 @@
+"""The platform service with real processes: a real router, the SMC3 emulator on a real pty
+behind pyserial, and commands over Zenoh."""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from drivesim.common.bus import Bus
+from drivesim.common.messages import ControlReply, ControlRequest, PlatformCommand, PlatformMode, Pose
+from drivesim.common.runtime import wait_until
+from tests.conftest import Rig
+
+pytestmark = pytest.mark.slow
+
+
+class Stream:
+    """A cueing stand-in: publishes one PlatformCommand per 90 Hz frame from a thread."""
+
+    def __init__(self, bus: Bus, instance: str = "study") -> None:
+        self.pub = bus.publisher("platform_command", instance=instance)
+        self.instance = instance
+        self.pitch = 0.0
+        self.frame = 0
+        self.running = True
+        self.last_sent_wall_ns = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        period = 1 / 90
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            if self.running:
+                self.frame += 1
+                self.pub.put(
+                    PlatformCommand(
+                        frame=self.frame,
+                        pose=Pose(pitch=self.pitch, roll=0.0, yaw=0.0),
+                        instance=self.instance,
+                        algorithm="test",
+                    )
+                )
+                self.last_sent_wall_ns = time.time_ns()
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+
+
+def control(bus: Bus, service: str, op: str, **args: object) -> ControlReply:
+    res = bus.query("control", ControlRequest(op=op, args=dict(args)), service=service, instance="main")
+    assert res.replies, f"{service} did not answer {op}"
+    return res.replies[0][1]
+
+
+@pytest.fixture
+def stack(rig: Rig, tmp_path: Path) -> Iterator[tuple[Rig, Bus, Stream, str]]:
+    link = str(tmp_path / f"smc3-{uuid.uuid4().hex[:6]}")
+    rig.drivesim("run", "emulator", "--set", f'link="{link}"')
+    rig.drivesim("run", "platform", "--set", f'serial_port="{link}"')
+    with rig.client() as bus:
+        stream = Stream(bus)
+        try:
+            yield rig, bus, stream, link
+        finally:
+            stream.close()
+
+
+def wait_mode(bus: Bus, mode: PlatformMode, timeout_s: float) -> bool:
+    sub = bus.subscriber("platform_state", "latest")
+    try:
+        return wait_until(lambda: (s := sub.latest()) is not None and s.msg.mode is mode, timeout_s)
+    finally:
+        sub.close()
+
+
+def arm_and_wait_active(bus: Bus) -> None:
+    state = bus.subscriber("platform_state", "latest")
+    assert wait_until(lambda: (s := state.latest()) is not None and s.msg.link_ok, 20.0), "no link"
+    # Right after the port opens the firmware version and feedback are not in yet: arm refuses
+    # with a reason until they are.
+    replies: list[ControlReply] = []
+
+    def armed() -> bool:
+        replies.append(control(bus, "platform", "arm"))
+        return replies[-1].ok
+
+    assert wait_until(armed, 5.0), replies[-1].error
+    assert wait_mode(bus, PlatformMode.ACTIVE, 15.0)
+
+
+def emulator_targets(bus: Bus) -> int:
+    res = bus.query("status", service="emulator", instance="main")
+    return int(res.replies[0][1].detail["target_frames"])
+
+
+def test_silence_parks_within_120_ms(stack: tuple[Rig, Bus, Stream, str]) -> None:
+    _, bus, stream, _ = stack
+    stream.pitch = math.radians(3.0)  # tilted, so parking has somewhere to go
+    arm_and_wait_active(bus)
+    state = bus.subscriber("platform_state", "latest")
+    assert wait_until(lambda: (s := state.latest()) is not None and s.msg.limited.pitch > math.radians(2.9), 15)
+    events = bus.subscriber("platform_events", "queue")
+    states = bus.subscriber("platform_state", "queue")
+    stream.running = False  # the cueing stream stops
+    parking = events.wait_for(lambda e: e.to_mode is PlatformMode.PARKING, 2.0)
+    assert parking is not None and parking.reason == "watchdog"
+    first_park_write = states.wait_for(lambda s: s.mode is PlatformMode.PARKING and s.write_stamp_ns > 0, 2.0)
+    assert first_park_write is not None
+    delay_ms = (first_park_write.write_stamp_ns - stream.last_sent_wall_ns) / 1e6
+    assert delay_ms <= 120.0, delay_ms
+    assert wait_mode(bus, PlatformMode.PARKED, 10.0)
+
+
+def test_unplug_faults_within_50_ms_and_replug_needs_rearm(stack: tuple[Rig, Bus, Stream, str]) -> None:
+    _, bus, stream, _ = stack
+    stream.pitch = math.radians(2.0)
+    arm_and_wait_active(bus)
+    events = bus.subscriber("platform_events", "queue")
+    t0 = time.time_ns()
+    assert control(bus, "emulator", "unplug").ok
+    fault = events.wait_for(lambda e: e.to_mode is PlatformMode.FAULT, 2.0)
+    assert fault is not None and fault.reason == "serial_fault"
+    assert (fault.stamp_ns - t0) / 1e6 <= 50.0, (fault.stamp_ns - t0) / 1e6
+
+    assert control(bus, "emulator", "replug").ok
+    state = bus.subscriber("platform_state", "latest")
+    assert wait_until(lambda: (s := state.latest()) is not None and s.msg.link_ok, 10.0)
+    before = emulator_targets(bus)
+    time.sleep(1.0)  # commands keep coming for a second: none of them may move the seat
+    assert emulator_targets(bus) == before
+    assert control(bus, "platform", "arm").ok is False  # fault latched: reset first
+    assert wait_until(lambda: control(bus, "platform", "reset").ok, 5.0)
+    arm_and_wait_active(bus)
+    assert emulator_targets(bus) > before
+
+
+def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig, Bus, Stream, str]) -> None:
+    rig, bus, stream, link = stack
+    stream.pitch = math.radians(4.0)
+    arm_and_wait_active(bus)
+    status = bus.subscriber("platform_state", "latest")
+
+    def tilted() -> bool:
+        s = status.latest()
+        return s is not None and abs(s.msg.delivered.pitch - stream.pitch) < 0.003
+
+    assert wait_until(tilted, 15.0)
+    platform = next(p for p in rig.procs if "platform" in p.args)  # type: ignore[operator]
+    platform.send_signal(signal.SIGKILL)
+    platform.wait()
+    res = bus.query("status", service="emulator", instance="main")
+    held = res.replies[0][1].detail["positions"]
+    assert abs(held[0] - 512) > 40  # the firmware holds the tilted seat
+
+    rig.drivesim("run", "platform", "--set", f'serial_port="{link}"')
+    before = emulator_targets(bus)
+    arm_and_wait_active(bus)
+    res = bus.query("status", service="emulator", instance="main")
+    detail = res.replies[0][1].detail
+    assert detail["target_frames"] > before
+    # No jump: the new process started where the seat was and the targets never left it.
+    for measured, target in zip(held, detail["targets"], strict=True):
+        assert abs(measured - target) <= 6, (held, detail["targets"])
