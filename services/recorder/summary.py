@@ -132,10 +132,14 @@ def render(summary: FileSummary) -> str:
         lines.append(f"attached  {', '.join(summary.attachments)}")
     lines.append("")
     width = max([len(c) for c in summary.channels] + [3])
-    lines.append(f"{'KEY':<{width}}  {'MESSAGES':>9} {'RATE Hz':>9} {'BYTES':>11} {'LOST':>6} {'GAPS':>5}  SCHEMA")
+    lines.append(
+        f"{'KEY':<{width}}  {'MESSAGES':>9} {'RATE Hz':>9} {'BYTES':>11} {'FIRST SEQ':>9} {'LOST':>6} "
+        f"{'GAPS':>5}  SCHEMA"
+    )
     for c in sorted(summary.channels.values(), key=lambda c: c.key):
         lines.append(
-            f"{c.key:<{width}}  {c.messages:>9} {c.rate_hz:>9.1f} {c.bytes:>11} {c.seq.lost:>6} {c.seq.gaps:>5}  "
+            f"{c.key:<{width}}  {c.messages:>9} {c.rate_hz:>9.1f} {c.bytes:>11} "
+            f"{'-' if c.seq.first_seq is None else c.seq.first_seq:>9} {c.seq.lost:>6} {c.seq.gaps:>5}  "
             f"{c.schema or '(none: ' + c.message_encoding + ')'}"
         )
     return "\n".join(lines)

@@ -208,3 +208,43 @@ def test_kill_9_mid_session_then_recover_keeps_all_but_the_last_second(rig: Rig,
         missing = sent_at_kill - len(seqs)
         # What a crash may lose: the open chunk (≤ flush_interval_s) plus what was in flight.
         assert 0 <= missing <= rate * 1.0, f"{key}: {missing} of {sent_at_kill} lost (> 1 s at {rate} Hz)"
+
+
+def test_physics_at_1000_hz_with_live_controls_recorded_without_loss(rig: Rig, tmp_path: Path) -> None:
+    """The physics service as the frame clock at 1000 Hz, driven by a talker, its listener answering
+    with wheel feedback: 20 s of the real services, every message of each recorded."""
+    out = tmp_path / "runs"
+    start_recorder(rig, out)
+    with rig.client() as bus:
+        wait_recording(bus)
+        rig.drivesim("run", "physics", "--set", "rate_hz=1000")
+        rig.drivesim("run", "echo_services:Talker", "--set", "rate_hz=1000")
+        rig.drivesim("run", "echo_services:Listener")
+        assert wait_until(lambda: channel_received(bus, "physics/state") > 0, 30.0)
+        assert wait_until(lambda: channel_received(bus, "physics/state") > 20_000, 45.0)
+        sent = {}
+        for service, counter, key in (
+            ("physics", "out:state:sent", "physics/state"),
+            ("talker", "out:controls:sent", "input/controls"),
+            ("listener", "out:feedback:sent", "input/feedback"),
+        ):
+            st = status_of(bus, service)
+            assert st is not None, service
+            sent[key] = st.counters[counter]
+        # Everything published up to now has reached the recorder before we stop it.
+        for key, n in sent.items():
+            assert wait_until(lambda key=key, n=n: channel_received(bus, key) >= n, 10.0), key
+        reply = control(bus, "stop")
+        assert reply.ok, reply.error
+    rec = read_recording(Path(str(reply.result["path"])))
+    for key, n in sent.items():
+        seqs = rec.seqs(f"drivesim/{rig.name}/{key}")
+        first = seqs[0]
+        assert seqs == list(range(first, first + len(seqs))), f"{key}: a gap inside the recording"
+        assert first + len(seqs) >= n, f"{key}: {first + len(seqs)} recorded up to, {n} sent"
+        # These services publish from their first moment; what they put before Zenoh routed the
+        # recorder's subscription to their new session goes nowhere (discovery, not recording).
+        assert first < 200, f"{key}: recording began at seq {first}"
+    assert json.loads(rec.metadata["drivesim.recording_summary"]["lost_since_start"]) == 0
+    params = json.loads(rec.metadata["drivesim.params"].get("physics/main", "{}"))
+    assert params == {} or params["rate_hz"] == 1000.0
