@@ -143,7 +143,7 @@ def plot(series: list[Series], path: Path) -> None:
     ax.set_xlabel("lap (trial)")
     ax.set_ylabel("SSQ total score")
     ax.set_title("SSQ total score per lap, each participant and the mean")
-    ax.set_ylim(bottom=0)
+    ax.set_ylim(bottom=-0.5)  # flat lines at zero stay visible above the axis
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize="small", ncol=2)
     fig.tight_layout()
