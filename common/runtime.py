@@ -151,6 +151,7 @@ class Core:
     def __init__(self, params: Params, instance: str = "main") -> None:
         self.params = params
         self.instance = instance
+        self.clock: Clock | None = None  # injected by the shell (or a test); cores read time only through it
         self.counters = Counters()
         self.last_error = ""
 
@@ -221,6 +222,7 @@ class ServiceShell:
         self.core = core
         self.bus = bus
         self.clock = clock
+        core.clock = clock
         self.service = check_name(core.service, "service")
         self.instance = check_name(core.instance, "instance")
         self.lifecycle = Lifecycle.STARTING

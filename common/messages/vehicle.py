@@ -74,6 +74,8 @@ class VehicleState(Message):
     throttle: float = doc("throttle applied this frame, 0..1")
     brake: float = doc("brake applied this frame, 0..1")
     frame_late_ns: int = doc("how late this frame started against its deadline, ns", default=0)
+    frame_start_ns: int = doc("wall clock when physics started this frame, ns since the Unix epoch (0: unknown)",
+                              default=0)  # fmt: skip
 
 
 class PhysicsEventKind(enum.Enum):

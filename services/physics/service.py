@@ -71,7 +71,7 @@ def _load_track(path: str) -> Track:
 _SELECTOR = {"D": GearSelector.DRIVE, "N": GearSelector.NEUTRAL, "R": GearSelector.REVERSE}
 
 
-def state_message(s: PhysicsState, late_ns: int = 0) -> VehicleState:
+def state_message(s: PhysicsState, late_ns: int = 0, start_ns: int = 0) -> VehicleState:
     """The wire message for one frame's state."""
     return VehicleState(
         frame=s.frame,
@@ -107,6 +107,7 @@ def state_message(s: PhysicsState, late_ns: int = 0) -> VehicleState:
         throttle=s.throttle,
         brake=s.brake,
         frame_late_ns=late_ns,
+        frame_start_ns=start_ns,
     )
 
 
@@ -183,10 +184,11 @@ class PhysicsService(Core):
         self._late.append(tick.late_ns)
         if tick.missed:
             self.counters.add("missed_frames", tick.missed)
+        start_wall_ns = self.clock.wall_ns() if self.clock is not None else 0
         controls = self._guard_input(now_ns)
         for _ in range(min(tick.missed, MAX_CATCH_UP_STEPS)):
             self._advance(controls, publish=False, out=out)
-        self._advance(controls, publish=True, out=out, late_ns=tick.late_ns)
+        self._advance(controls, publish=True, out=out, late_ns=tick.late_ns, start_ns=start_wall_ns)
         return out
 
     def _guard_input(self, now_ns: int) -> Controls | None:
@@ -202,12 +204,17 @@ class PhysicsService(Core):
         return None if stale else self._last_controls
 
     def _advance(
-        self, controls: Controls | None, publish: bool, out: list[tuple[str, Message]], late_ns: int = 0
+        self,
+        controls: Controls | None,
+        publish: bool,
+        out: list[tuple[str, Message]],
+        late_ns: int = 0,
+        start_ns: int = 0,
     ) -> None:
         result = self.sim.step(vehicle_controls(controls), self.dt)
         out.extend(("events", event_message(e)) for e in result.events)
         if publish:
-            out.append(("state", state_message(result.state, late_ns)))
+            out.append(("state", state_message(result.state, late_ns, start_ns)))
 
     def control(self, op: str, args: dict[str, Any], now_ns: int) -> dict[str, Any]:
         if op == "reset":
