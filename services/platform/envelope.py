@@ -21,19 +21,56 @@ What the envelope enforces, whatever arrives:
   it last emitted. It is stateful and never jumps: a rejected or missing command means the previous
   target is held and the output keeps moving smoothly towards it.
 
-How the limiter guarantees the bounds (proof sketch, so the tests can check each step):
+How the limiter works: a discrete-time jerk-limited tracker per axis with a braking check, and no
+fixed delay. Units inside are radians and *per frame*: for an axis, ``x`` is the emitted position,
+``d1 = Δx``, ``d2 = Δ²x``, ``d3 = Δ³x`` — exactly the finite differences the tests take of the
+emitted frames — with caps ``J = jerk·dt³``, ``A = accel·dt²`` and ``V_i = min(rate, motor_speed /
+gain_i)·dt``; ``M = motor_speed·dt``, ``F`` the front travel.
 
 1. The target is mapped into ``C`` (box clamp, then scaling pitch/roll towards neutral if the front
-   travel is exceeded — continuous, no jumps).
-2. Stage 1 ``r`` moves along the straight line towards the target, the step scaled so that every
-   axis moves ≤ ``rate·dt`` and every motor ≤ ``motor_speed·dt``. ``C`` is convex, so ``r ∈ C``.
-3. Two moving averages (``N`` then ``M`` frames) follow. Each output is a convex combination of
-   past ``r`` values, so it stays in ``C``; the averages are linear, so rate and motor-speed bounds
-   carry through; ``|Δ²y| ≤ 2·rate·dt/N`` and ``|Δ³z| ≤ 2·max|Δ²y|/M`` give the acceleration and jerk
-   bounds with ``N = ⌈2·rate/(accel·dt)⌉`` and ``M = ⌈4·rate/(N·jerk·dt²)⌉``.
-
-The price is latency: about ``(N + M − 2)/2`` frames (≈ 0.19 s with the defaults). A time-optimal
-jerk-limited filter would be faster; it must then pass the same property tests.
+   travel is exceeded — continuous, no jumps). Non-finite targets hold the last one.
+2. Each axis proposes a candidate new frame (never checked for safety at this point):
+   *exact tracking* — land on the target this very frame — when the needed ``|d3| ≤ J`` and the
+   resulting state matches the target's own motion (its differences) to within one jerk step;
+   otherwise *closing in* time-optimally: the ``d2`` whose braking manoeuvre (below), relative to
+   the target moving on at its own speed, comes to rest on the target (a bracket and a few
+   regula-falsi steps; the bracket ends are the fastest changes that do not overshoot ``V_i``).
+   So motion within the limits is reproduced with zero lag; the output deviates only when a
+   limit binds, and approaches a step target without overshoot.
+3. **Braking law B** (``_brake``): a fixed, stateless rule mapping ``(d1, d2)`` to the next ``d2``
+   with ``|Δd2| ≤ J`` and ``|d2| ≤ A``, which brings ``d1`` to zero as fast as it can and reaches
+   *exact* rest (``d1 = d2 = 0``) through a terminal rule. The *braking path* of a state is the
+   sequence of frames obtained by iterating B (the same float operations as a real frame) until
+   exact rest.
+4. **Safety check.** A state ``s`` is *safe* when its braking path reaches rest within ``K`` frames
+   and every frame on it is inside the axis's box bounds with ``|d1| ≤ V_i`` and ``|d2| ≤ A``
+   (``_path`` simulates it and returns ``R = max|x|``, ``W = max|d1|`` and the rest point), and the
+   pitch and roll paths together satisfy ``pg·R_p + rg·R_r ≤ F`` and ``pg·W_p + rg·W_r ≤ M``.
+   A candidate is accepted only if it is safe; otherwise the limiter bisects the jerk between B's
+   step (λ = 0) and the candidate (λ = 1) — per axis for the box/rate checks, then jointly (one λ
+   for pitch and roll) for the shared front motors — and keeps the largest safe λ found.
+5. **Why the bounds hold.** *Invariant:* the current state is safe (for the coupled terms, with
+   stored upper bounds ``R``, ``W``). At :meth:`MotionLimiter.reset` it holds: rest inside ``C``,
+   the path is the single frame, ``R = |x|``, ``W = 0``. Each step either accepts a candidate that
+   was checked safe, or takes B's step (λ = 0). B's step needs no check: B is a fixed feedback
+   law, so the braking path of the B-successor is exactly the tail of the current braking path
+   (same floats), hence inside the same bounds, at rest one frame sooner, and with ``R``, ``W``
+   no larger — the stored bounds stay valid. So the invariant holds for ever, whatever the
+   targets (jumps to the far edge, reversals at full speed). Every emitted frame is the first
+   frame of a safe path, therefore: inside the box and, since ``|x| ≤ R``,
+   ``pg·|pitch| + rg·|roll| ≤ pg·R_p + rg·R_r ≤ F`` (and ``F ≤ motor_angle_max``, rear motor via
+   ``yaw_max``): inside ``C`` and within every motor angle. Per-axis rate ``|d1| ≤ V_i ≤ rate·dt``;
+   front motor speed ``|pg·d1_p ± rg·d1_r| ≤ pg·W_p + rg·W_r ≤ M``, rear ``yg·|d1_y| ≤ M``;
+   ``|d2| ≤ A``; and ``|d3| ≤ J`` because every candidate, B's step and their convex
+   combinations change ``d2`` by at most ``J``. The coupling is handled conservatively: each axis's
+   worst ``|x|`` and ``|d1|`` over its *whole* braking path are summed, as if they coincided.
+   Bounds over ``n`` frames follow by summing (``|Δ_n x| ≤ n·V``, ``|Δ²_n x| ≤ n²·A``, ``|Δ³_n x| ≤
+   n³·J``), which is how ``tests/platform/platform_sim.py`` measures them. All of this holds up to
+   float rounding of the differences of the emitted values (~1e-16 rad); the safety check
+   compares the very floats that will be emitted.
+6. The tracking logic (step 2) affects only how well the target is followed, never safety; the
+   check is in step 4. Cost: a handful of short path simulations per axis (≈ 20 µs per frame for
+   three axes when tracking smooth motion, more while a limit binds; see the tests).
 
 Limits are a frozen dataclass validated at construction; config that tries to widen them beyond
 the H3 mechanics (or the engineering ceilings in ``reference/safety.md``) is rejected. There is no
@@ -44,7 +81,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from enum import Enum
@@ -59,6 +95,10 @@ from drivesim.services.platform.kinematics import (
 )
 
 NS_PER_S = 1_000_000_000
+_KMAX_CAP = 400  # frames of braking the limiter simulates at most
+_BISECT = 6  # bisection steps when a limit binds (resolution 1/64 of the wanted jerk change)
+_Frame = tuple[float, float, float, tuple[float, float, float]]  # (d2, d1, x, path summary)
+_SECANT = 3  # regula-falsi steps when closing in on a target
 
 
 class EnvelopeConfigError(ValueError):
@@ -310,106 +350,387 @@ class EnvelopeRegion:
 
 
 class MotionLimiter:
-    """Stateful limiter: one :meth:`step` per frame period. See the module docstring."""
+    """Stateful limiter: one :meth:`step` per frame period. See the module docstring.
+
+    State per axis (radians, per-frame units): the last emitted position ``x``, its first and
+    second differences ``d1``, ``d2`` (so ``d1/dt`` is the rate, ``d2/dt²`` the acceleration), and
+    a conservative summary of the braking path from the current state (largest ``|x|`` and
+    ``|d1|`` on it, and where it comes to rest).
+    """
 
     __slots__ = (
+        "_a",
+        "_d1",
+        "_d2",
+        "_hi",
+        "_j",
+        "_kmax",
+        "_lo",
         "_motor_step",
-        "_r",
-        "_r_hist",
-        "_rate_step",
-        "_still",
-        "_y_hist",
+        "_peak",
+        "_reach",
+        "_small",
+        "_stop",
+        "_target",
+        "_vcap",
+        "_vt",
+        "_x",
         "dt",
         "geometry",
-        "m_frames",
-        "n_frames",
         "output",
         "region",
     )
 
     def __init__(self, limits: EnvelopeLimits, geometry: Geometry, start: Pose = NEUTRAL):
-        self.region = EnvelopeRegion(limits, geometry)
+        self.region = region = EnvelopeRegion(limits, geometry)
         self.geometry = geometry
-        self.dt = limits.frame_period_s
-        rate = math.radians(limits.rate_max_deg_s)
-        accel = math.radians(limits.accel_max_deg_s2)
-        jerk = math.radians(limits.jerk_max_deg_s3)
-        self._rate_step = rate * self.dt
-        self._motor_step = math.radians(limits.motor_speed_max_deg_s) * self.dt
-        self.n_frames = max(1, math.ceil(2.0 * rate / (accel * self.dt)))
-        self.m_frames = max(1, math.ceil(4.0 * rate / (self.n_frames * jerk * self.dt * self.dt)))
-        self._r: list[float] = [0.0, 0.0, 0.0]
-        self._r_hist: list[deque[float]] = []
-        self._y_hist: list[deque[float]] = []
-        self._still = 0
-        self.output = Pose(0.0, 0.0, 0.0)
+        self.dt = dt = limits.frame_period_s
+        rate_step = math.radians(limits.rate_max_deg_s) * dt
+        self._motor_step = motor_step = math.radians(limits.motor_speed_max_deg_s) * dt
+        self._a = math.radians(limits.accel_max_deg_s2) * dt * dt
+        self._j = math.radians(limits.jerk_max_deg_s3) * dt * dt * dt
+        self._small = min(self._a, self._j)
+        gains = (geometry.pitch_gain, geometry.roll_gain, geometry.yaw_gain)
+        self._vcap = tuple(min(rate_step, motor_step / g) for g in gains)
+        self._lo = (region.pitch_min, -region.roll_max, -region.yaw_max)
+        self._hi = (region.pitch_max, region.roll_max, region.yaw_max)
+        # Longest braking manoeuvre we simulate (frames): full rate to rest takes about
+        # rate/accel + accel/jerk; beyond the cap a state counts as unsafe (conservative).
+        v = max(self._vcap)
+        self._kmax = min(_KMAX_CAP, math.ceil(2.0 * (v / self._a + self._a / self._j)) + 10)
+        self._x = [0.0, 0.0, 0.0]
+        self._d1 = [0.0, 0.0, 0.0]
+        self._d2 = [0.0, 0.0, 0.0]
+        self._reach = [0.0, 0.0, 0.0]
+        self._peak = [0.0, 0.0, 0.0]
+        self._stop = [0.0, 0.0, 0.0]
+        self._vt = [0.0, 0.0, 0.0]
+        self._target = NEUTRAL
+        self.output = NEUTRAL
         self.reset(start)
 
     @property
     def latency_frames(self) -> float:
-        return (self.n_frames + self.m_frames - 2) / 2.0
+        """Lag of the output behind a command whose motion is within the limits: none.
+
+        Such motion is reproduced exactly in the same frame. When a limit binds the output does
+        not lag by a fixed amount; it follows the fastest motion the limits allow instead.
+        """
+        return 0.0
 
     def reset(self, pose: Pose) -> None:
         """Start at rest at ``pose`` (clamped into C). Only when no motion is commanded (boot, re-arm)."""
         start = self.region.clamp(pose) if all(math.isfinite(v) for v in pose) else Pose(0.0, 0.0, 0.0)
-        self._r = list(start)
-        self._r_hist = [deque([v] * self.n_frames, maxlen=self.n_frames) for v in start]
-        self._y_hist = [deque([v] * self.m_frames, maxlen=self.m_frames) for v in start]
-        self._still = self.n_frames + self.m_frames
+        self._x = list(start)
+        self._d1 = [0.0, 0.0, 0.0]
+        self._d2 = [0.0, 0.0, 0.0]
+        self._reach = [abs(v) for v in start]
+        self._peak = [0.0, 0.0, 0.0]
+        self._stop = list(start)
+        self._vt = [0.0, 0.0, 0.0]
+        self._target = start
         self.output = start
 
     @property
     def stage1(self) -> Pose:
-        """Where the limiter is heading now (its rate-limited target)."""
-        return Pose(self._r[0], self._r[1], self._r[2])
+        """Where the output comes to rest if it brakes now (a hold here stops without overshoot)."""
+        s = self._stop
+        return Pose(s[0], s[1], s[2])
 
     @property
     def stationary(self) -> bool:
-        """True when the output has settled (no motion in the pipeline)."""
-        return self._still >= self.n_frames + self.m_frames
+        """True when the output is at rest on its (clamped) target: nothing more will move."""
+        d1, d2 = self._d1, self._d2
+        return (
+            d1[0] == 0.0
+            and d1[1] == 0.0
+            and d1[2] == 0.0
+            and d2[0] == 0.0
+            and d2[1] == 0.0
+            and d2[2] == 0.0
+            and self.output == self._target
+        )
+
+    # -- the braking manoeuvre ------------------------------------------------------------------
+
+    def _brake(self, d1: float, d2: float) -> float:
+        """The braking law B: the next second difference that brings ``d1`` to rest fastest.
+
+        Terminal: when ``d1`` can be zeroed now and ``d2`` next frame within the jerk limit, do
+        exactly that (so rest is reached exactly). Otherwise, moving in direction ``sign``, take
+        the largest deceleration ``q`` from which releasing it at ``+j`` per frame still ends with
+        ``sign·d1 ≥ 0`` (``f(q) = q(k+1) − j·k(k+1)/2 ≤ sign·d1`` with ``k = ⌈q/j⌉ − 1``, solved
+        exactly), limited to one jerk step from ``d2`` and to the acceleration limit.
+
+        :meth:`_path` and :meth:`_rest_offset` inline this very expression (speed); a test checks
+        they agree bit for bit.
+        """
+        j = self._j
+        small = self._small
+        if -small <= d1 <= small and -j <= d1 + d2 <= j:
+            return -d1  # terminal: d1 becomes exactly 0 now, d2 exactly 0 next frame
+        if d1 > 0.0 or (d1 == 0.0 and d2 > 0.0):
+            u1, u2, sign = d1, d2, 1.0
+        else:
+            u1, u2, sign = -d1, -d2, -1.0
+        k = math.floor((math.sqrt(1.0 + 8.0 * u1 / j) - 1.0) * 0.5)
+        u = u1 / (k + 1) + j * k * 0.5
+        u = max(-u, u2 - j, -self._a)
+        if u > u2 + j:
+            u = u2 + j
+        return sign * u
+
+    def _path(self, axis: int, x: float, d1: float, d2: float) -> tuple[float, float, float] | None:
+        """Simulate B from (x, d1, d2) to exact rest; ``(max |x|, max |d1|, rest x)`` or None if unsafe.
+
+        Unsafe: any position outside the axis's bounds, any ``|d1|`` above its cap, ``|d2|``
+        above the acceleration limit, or no exact rest within ``_kmax`` frames.
+        """
+        lo, hi, vcap, a = self._lo[axis], self._hi[axis], self._vcap[axis], self._a
+        if not (lo <= x <= hi and -vcap <= d1 <= vcap and -a <= d2 <= a):
+            return None
+        j, small, sqrt, floor = self._j, self._small, math.sqrt, math.floor
+        reach = x if x >= 0.0 else -x
+        peak = d1 if d1 >= 0.0 else -d1
+        for _ in range(self._kmax):
+            if d1 == 0.0 and d2 == 0.0:
+                return reach, peak, x
+            # d2 = self._brake(d1, d2), inlined:
+            if -small <= d1 <= small and -j <= d1 + d2 <= j:
+                d2 = -d1
+            else:
+                if d1 > 0.0 or (d1 == 0.0 and d2 > 0.0):
+                    u1, u2, sign = d1, d2, 1.0
+                else:
+                    u1, u2, sign = -d1, -d2, -1.0
+                k = floor((sqrt(1.0 + 8.0 * u1 / j) - 1.0) * 0.5)
+                u = u1 / (k + 1) + j * k * 0.5
+                u = max(-u, u2 - j, -a)
+                if u > u2 + j:
+                    u = u2 + j
+                d2 = sign * u
+            d1 = d1 + d2
+            x = x + d1
+            if not (lo <= x <= hi and -vcap <= d1 <= vcap):
+                return None
+            if x > reach or -x > reach:
+                reach = x if x >= 0.0 else -x
+            if d1 > peak or -d1 > peak:
+                peak = d1 if d1 >= 0.0 else -d1
+        return None
+
+    def _rest_offset(self, y: float, y1: float, y2: float) -> float:
+        """Where braking with B from relative state (y, y1, y2) comes to rest (y at y1 = y2 = 0)."""
+        j, small, a, sqrt, floor = self._j, self._small, self._a, math.sqrt, math.floor
+        for _ in range(self._kmax):
+            if y1 == 0.0 and y2 == 0.0:
+                break
+            # y2 = self._brake(y1, y2), inlined:
+            if -small <= y1 <= small and -j <= y1 + y2 <= j:
+                y2 = -y1
+            else:
+                if y1 > 0.0 or (y1 == 0.0 and y2 > 0.0):
+                    u1, u2, sign = y1, y2, 1.0
+                else:
+                    u1, u2, sign = -y1, -y2, -1.0
+                k = floor((sqrt(1.0 + 8.0 * u1 / j) - 1.0) * 0.5)
+                u = u1 / (k + 1) + j * k * 0.5
+                u = max(-u, u2 - j, -a)
+                if u > u2 + j:
+                    u = u2 + j
+                y2 = sign * u
+            y1 = y1 + y2
+            y = y + y1
+        return y
+
+    # -- tracking -------------------------------------------------------------------------------
+
+    def _propose(self, axis: int, t: float, vt: float, at: float) -> tuple[float, float, float]:
+        """The tracking candidate ``(d2, d1, x)`` for the new frame; no safety check here."""
+        x, d1, d2 = self._x[axis], self._d1[axis], self._d2[axis]
+        j, small = self._j, self._small
+        # Exact tracking: land on the target this frame, if the jerk allows it and the state then
+        # matches the target's own motion closely enough to keep following it.
+        e = t - x
+        dd = e - d1
+        if -j <= dd - d2 <= j:
+            r1 = e - vt
+            r2 = dd - at
+            if -small <= r1 <= small and -j <= r1 + r2 <= j:
+                return dd, e, t
+        # Otherwise close in, time-optimally: relative to the target moving on at its own speed
+        # (fed forward only while plausible: no jump in it), pick the second difference whose
+        # braking manoeuvre comes to rest on the target. The candidates span the fastest change
+        # that does not overshoot the rate cap either way (B applied to the speed error).
+        vcap = self._vcap[axis]
+        if not (-2.0 * self._a <= at <= 2.0 * self._a and -vcap <= vt <= vcap):
+            vt = 0.0
+        brake = self._brake
+        hi = brake(d1 - vcap, d2)
+        lo = brake(d1 + vcap, d2)
+        base = x + d1 - t
+
+        def offset(nd2: float) -> float:
+            return self._rest_offset(base + nd2, d1 + nd2 - vt, nd2)
+
+        f_hi = offset(hi)
+        if f_hi <= 0.0:
+            best = hi
+        else:
+            f_lo = offset(lo)
+            if f_lo >= 0.0:
+                best = lo
+            else:
+                if vt == 0.0:
+                    # Braking comes to rest at the stored stop point: a free bracket point.
+                    b = brake(d1, d2)
+                    f_b = self._stop[axis] - t
+                    if lo < b < hi:
+                        if f_b > 0.0:
+                            hi, f_hi = b, f_b
+                        elif f_b < 0.0:
+                            lo, f_lo = b, f_b
+                        else:
+                            lo = hi = b
+                # Regula falsi (Illinois) on the bracket; keep the end on the near side.
+                side = 0
+                for _ in range(_SECANT):
+                    if not lo < hi:
+                        break
+                    mid = lo + (hi - lo) * (-f_lo) / (f_hi - f_lo)
+                    if not lo < mid < hi:
+                        break
+                    f_mid = offset(mid)
+                    if f_mid > 0.0:
+                        hi, f_hi = mid, f_mid
+                        if side > 0:
+                            f_lo *= 0.5
+                        side = 1
+                    elif f_mid < 0.0:
+                        lo, f_lo = mid, f_mid
+                        if side < 0:
+                            f_hi *= 0.5
+                        side = -1
+                    else:
+                        lo = hi = mid
+                        break
+                if vt == 0.0 and x < t:
+                    best = lo
+                elif vt == 0.0 and x > t:
+                    best = hi
+                else:
+                    best = lo if -f_lo < f_hi else hi
+        nd1 = d1 + best
+        return best, nd1, x + nd1
+
+    def _along(self, axis: int, nd2: float) -> tuple[float, float, float, tuple[float, float, float] | None]:
+        """The new frame for second difference ``nd2`` and its braking-path summary (None: unsafe)."""
+        nd1 = self._d1[axis] + nd2
+        nx = self._x[axis] + nd1
+        return nd2, nd1, nx, self._path(axis, nx, nd1, nd2)
 
     def step(self, target: Pose) -> Pose:
         """Advance one frame towards ``target``; returns the limited pose to emit."""
         if not (math.isfinite(target[0]) and math.isfinite(target[1]) and math.isfinite(target[2])):
-            target = self.stage1  # defensive: the gate already refuses these
-        x = self.region.clamp(target)
-        r = self._r
-        d0, d1, d2 = x[0] - r[0], x[1] - r[1], x[2] - r[2]
-        scale = 1.0
-        rate_step = self._rate_step
-        for d in (d0, d1, d2):
-            if abs(d) * scale > rate_step:
-                scale = rate_step / abs(d)
-        g = self.geometry
-        pitch_part, roll_part = g.pitch_gain * d0, g.roll_gain * d1
-        motor_step = self._motor_step
-        for du in (pitch_part + roll_part, pitch_part - roll_part, g.yaw_gain * d2):
-            if abs(du) * scale > motor_step:
-                scale = motor_step / abs(du)
-        # Within reach: land exactly on the (in-C) target rather than an ulp beside it.
-        new_r = [x[0], x[1], x[2]] if scale >= 1.0 else [r[0] + scale * d0, r[1] + scale * d1, r[2] + scale * d2]
-        if new_r == r:
-            self._still += 1
-        else:
-            self._still = 0
-        self._r = new_r
-        out = [0.0, 0.0, 0.0]
-        n, m = self.n_frames, self.m_frames
+            target = self._target  # defensive: the gate already refuses these; hold the last one
+        goal = self.region.clamp(target)
+        prev, vt_prev = self._target, self._vt
+        vt = [goal[0] - prev[0], goal[1] - prev[1], goal[2] - prev[2]]
+        self._target = goal
+        self._vt = vt
+        x, d1 = self._x, self._d1
+        chosen: list[_Frame] = []
+        brakes: list[float] = []
         for axis in range(3):
-            r_hist = self._r_hist[axis]
-            r_hist.append(new_r[axis])
-            y_hist = self._y_hist[axis]
-            y_hist.append(math.fsum(r_hist) / n)
-            out[axis] = math.fsum(y_hist) / m
-        # Rounding can leave a convex combination an ulp outside C; pull it back (sub-nanoradian).
-        region = self.region
-        pose = Pose(
-            min(region.pitch_max, max(region.pitch_min, out[0])),
-            min(region.roll_max, max(-region.roll_max, out[1])),
-            min(region.yaw_max, max(-region.yaw_max, out[2])),
-        )
-        self.output = pose
+            b = self._brake(d1[axis], self._d2[axis])
+            brakes.append(b)
+            # Braking needs no check: its path is the tail of the current one (module docstring).
+            fallback = (b, d1[axis] + b, x[axis] + (d1[axis] + b), self._summary(axis))
+            if goal[axis] == self._stop[axis] and vt[axis] == 0.0:
+                chosen.append(fallback)  # holding where braking ends: brake (exact controlled stop)
+                continue
+            nd2, nd1, nx = self._propose(axis, goal[axis], vt[axis], vt[axis] - vt_prev[axis])
+            summary = self._path(axis, nx, nd1, nd2)
+            if summary is not None:
+                chosen.append((nd2, nd1, nx, summary))
+                continue
+            best = fallback
+            lo, hi = 0.0, 1.0
+            for _ in range(_BISECT):
+                mid = 0.5 * (lo + hi)
+                cand = self._along(axis, b + mid * (nd2 - b))
+                if cand[3] is None:
+                    hi = mid
+                else:
+                    lo = mid
+                    best = (cand[0], cand[1], cand[2], cand[3])
+            chosen.append(best)
+        # Pitch and roll share the front motors: the braking paths' worst |x| and |d1| must fit the
+        # front travel and the motor speed together. Else first hold back one axis towards
+        # braking (the other keeps its candidate); if neither works, both jointly. λ = 0 of the
+        # joint scaling is braking on both, which is always safe.
+        if not self._front_ok(chosen[0][3], chosen[1][3]):
+            fallbacks = (
+                (brakes[0], d1[0] + brakes[0], x[0] + (d1[0] + brakes[0]), self._summary(0)),
+                (brakes[1], d1[1] + brakes[1], x[1] + (d1[1] + brakes[1]), self._summary(1)),
+            )
+            best_lam = -1.0
+            best_pr = [fallbacks[0], fallbacks[1]]
+            for held in (0, 1):
+                pair = [chosen[0], chosen[1]]
+                pair[held] = fallbacks[held]
+                if not self._front_ok(pair[0][3], pair[1][3]):
+                    continue  # even braking this axis alone does not make room
+                lam, entry = self._scale_front([held], brakes, chosen, pair)
+                if lam > best_lam:
+                    best_lam, best_pr = lam, entry
+            if best_lam < 0.0:
+                best_lam, best_pr = self._scale_front([0, 1], brakes, chosen, [fallbacks[0], fallbacks[1]])
+            chosen[0], chosen[1] = best_pr[0], best_pr[1]
+        for axis in range(3):
+            nd2, nd1, nx, (reach, peak, stop) = chosen[axis]
+            self._d2[axis] = nd2
+            self._d1[axis] = nd1
+            self._x[axis] = nx
+            self._reach[axis] = reach
+            self._peak[axis] = peak
+            self._stop[axis] = stop
+        self.output = pose = Pose(self._x[0], self._x[1], self._x[2])
         return pose
+
+    def _summary(self, axis: int) -> tuple[float, float, float]:
+        return self._reach[axis], self._peak[axis], self._stop[axis]
+
+    def _front_ok(self, pitch: tuple[float, float, float], roll: tuple[float, float, float]) -> bool:
+        g = self.geometry
+        return (
+            g.pitch_gain * pitch[0] + g.roll_gain * roll[0] <= self.region.front_travel
+            and g.pitch_gain * pitch[1] + g.roll_gain * roll[1] <= self._motor_step
+        )
+
+    def _scale_front(
+        self, axes: list[int], brakes: list[float], chosen: list[_Frame], safe: list[_Frame]
+    ) -> tuple[float, list[_Frame]]:
+        """Bisect λ for ``axes`` (jerk from braking, λ = 0, to the candidate, λ = 1); the other of
+        pitch/roll keeps ``chosen``. ``safe`` is the λ = 0 pair, known to pass. Largest safe λ found."""
+        best = (0.0, safe)
+        lo, hi = 0.0, 1.0
+        for _ in range(_BISECT):
+            mid = 0.5 * (lo + hi)
+            pair = [chosen[0], chosen[1]]
+            ok = True
+            for axis in axes:
+                c = self._along(axis, brakes[axis] + mid * (chosen[axis][0] - brakes[axis]))
+                if c[3] is None:
+                    ok = False
+                    break
+                pair[axis] = (c[0], c[1], c[2], c[3])
+            if ok and self._front_ok(pair[0][3], pair[1][3]):
+                lo = mid
+                best = (mid, pair)
+            else:
+                hi = mid
+        return best
 
     def motor_angles(self) -> MotorAngles:
         return pose_to_motor_angles(self.output, self.geometry)

@@ -103,11 +103,13 @@ def check_frames(
                 angle = abs(c - m.centre_count) / m.counts_per_deg
                 assert angle <= motor_max + 0.5 / m.counts_per_deg, (counts, "motor angle")
             pitch, roll, yaw = pose
-            assert limits.pitch_min_deg - q_pitch <= pitch <= limits.pitch_max_deg + q_pitch, pose
-            assert abs(roll) <= limits.roll_max_deg + q_roll, pose
-            assert abs(yaw) <= limits.yaw_max_deg + q_yaw, pose
+            # + 1e-9: float noise of the decoding itself (a pose exactly on a limit whose counts
+            # both round outwards decodes to limit + q ± 1 ulp), as for the differences below.
+            assert limits.pitch_min_deg - q_pitch - 1e-9 <= pitch <= limits.pitch_max_deg + q_pitch + 1e-9, pose
+            assert abs(roll) <= limits.roll_max_deg + q_roll + 1e-9, pose
+            assert abs(yaw) <= limits.yaw_max_deg + q_yaw + 1e-9, pose
             front = g.pitch_gain * abs(pitch) + g.roll_gain * abs(roll)
-            assert front <= front_max + 1.0 / cpd, (pose, "front travel")
+            assert front <= front_max + 1.0 / cpd + 1e-9, (pose, "front travel")
         for k in range(1, len(run)):
             for i in range(3):
                 dc = abs(run[k][i] - run[k - 1][i])

@@ -214,3 +214,200 @@ def test_ramp_respects_rate_and_accel_and_arrives(p, r, y, rate, accel):
         assert max(map(abs, v)) <= rate * (1 + 1e-9) + 1e-12
         a = [(b - c) / dt for c, b in itertools.pairwise(v)]
         assert max(map(abs, a), default=0) <= accel * (1 + 1e-6) + 1e-9
+
+
+# ---------------------------------------------------------------------------------------------
+# The limiter on its own: no lag within the limits, no overshoot, every bound on the edge cases
+
+REGION = MotionLimiter(LIMITS, KIN.geometry).region
+EDGE_VALUES = (
+    REGION.pitch_min,
+    REGION.pitch_max,
+    REGION.roll_max,
+    -REGION.roll_max,
+    REGION.yaw_max,
+    -REGION.yaw_max,
+    0.0,
+    1.0,
+    -1.0,
+)
+
+
+def run_limiter(targets, limits=LIMITS, start=None):
+    lim = MotionLimiter(limits, KIN.geometry, start or Pose(0.0, 0.0, 0.0))
+    poses = [lim.output]
+    for t in targets:
+        poses.append(lim.step(t))
+    frames = [(k * PERIOD_NS, pose_to_counts(p, KIN)) for k, p in enumerate(poses)]
+    return lim, poses, frames
+
+
+def lag_frames(reference, output):
+    """The shift (frames) that best aligns output with reference (least squares, 0..20)."""
+    best, best_err = 0, math.inf
+    for lag in range(21):
+        err = sum((o - r) ** 2 for r, o in zip(reference[: len(reference) - lag], output[lag:], strict=True))
+        if err < best_err:
+            best, best_err = lag, err
+    return best
+
+
+def sine_targets(amp_deg=1.0, hz=0.5, seconds=6.0, smooth_start=True):
+    a = math.radians(amp_deg)
+    w = 2 * math.pi * hz
+    dt = LIMITS.frame_period_s
+    out = []
+    for k in range(1, round(seconds / dt) + 1):
+        t = k * dt
+        if smooth_start:  # starts at rest: 1 - cos
+            out.append(
+                Pose(a * (1 - math.cos(w * t)), -0.8 * a * (1 - math.cos(w * t)), 0.5 * a * (1 - math.cos(w * t)))
+            )
+        else:  # starts with a speed step: the limiter must catch up first
+            out.append(Pose(a * math.sin(w * t), a * math.cos(w * t) - a, 0.5 * a * math.sin(w * t)))
+    return out
+
+
+def test_small_smooth_motion_is_reproduced_with_no_lag():
+    targets = sine_targets()
+    lim, poses, frames = run_limiter(targets)
+    assert lim.latency_frames == 0.0
+    for t, p in zip(targets, poses[1:], strict=True):
+        assert max(abs(a - b) for a, b in zip(t, p, strict=True)) < 1e-12  # same frame, no lag
+    check_float_poses(poses, LIMITS, lim.region)
+    check_frames(frames, LIMITS, KIN)
+
+
+def test_smooth_motion_after_a_speed_step_is_caught_and_then_has_no_lag():
+    targets = sine_targets(smooth_start=False)
+    lim, poses, frames = run_limiter(targets)
+    catch = 30  # 0.3 s to absorb the initial speed step (infinite acceleration)
+    for axis in range(3):
+        ref = [t[axis] for t in targets[catch:]]
+        out = [p[axis] for p in poses[1 + catch :]]
+        assert lag_frames(ref, out) <= 2
+        assert max(abs(r - o) for r, o in zip(ref, out, strict=True)) < 1e-9
+    check_float_poses(poses, LIMITS, lim.region)
+    check_frames(frames, LIMITS, KIN)
+
+
+@pytest.mark.parametrize("amp_deg", [0.05, 0.5, 2.0, 5.0, 9.0, 30.0])
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_step_target_settles_exactly_without_overshoot(amp_deg, axis):
+    for sign in (1.0, -1.0):
+        raw = [0.0, 0.0, 0.0]
+        raw[axis] = sign * math.radians(amp_deg)
+        goal = REGION.clamp(Pose(*raw))
+        lim, poses, frames = run_limiter([Pose(*raw)] * 300)
+        direction = 1.0 if goal[axis] > 0 else -1.0
+        for p in poses:
+            assert direction * (p[axis] - goal[axis]) <= 1e-15  # never beyond the target
+            assert lim.region.contains(p)
+        assert lim.stationary and lim.output == goal
+        settled = next(k for k, p in enumerate(poses) if p == goal)
+        assert all(p == goal for p in poses[settled:])
+        check_float_poses(poses, LIMITS, lim.region)
+        check_frames(frames, LIMITS, KIN)
+
+
+def test_reversal_at_full_speed_towards_the_far_edges():
+    far = Pose(1.0, 1.0, 1.0)  # clamped to the front-travel corner and the yaw limit
+    targets = [Pose(-1.0, -1.0, -1.0)] * 40 + [far] * 200 + [Pose(-1.0, 1.0, -1.0)] * 200
+    lim, poses, frames = run_limiter(targets, start=Pose(REGION.pitch_max * 0.5, 0.0, 0.0))
+    check_float_poses(poses, LIMITS, lim.region)
+    check_frames(frames, LIMITS, KIN)
+    yaw_speed = max(abs(b.yaw - a.yaw) for a, b in itertools.pairwise(poses)) / LIMITS.frame_period_s
+    assert math.degrees(yaw_speed) > 0.99 * LIMITS.rate_max_deg_s  # really at full speed
+    assert lim.stationary and lim.output == REGION.clamp(targets[-1])
+
+
+def test_a_hold_at_stage1_is_a_controlled_stop_with_no_overshoot():
+    lim = MotionLimiter(LIMITS, KIN.geometry)
+    for _ in range(12):
+        lim.step(Pose(1.0, -1.0, 1.0))  # accelerating hard
+    assert not lim.stationary
+    hold = lim.stage1
+    previous = lim.output
+    for _ in range(100):
+        pose = lim.step(hold)
+        for axis in range(3):  # braking only: never past the stop point
+            assert (pose[axis] - previous[axis]) * (hold[axis] - pose[axis]) >= -1e-18
+        previous = pose
+        if lim.stationary:
+            break
+    assert lim.stationary and lim.output == hold
+
+
+def test_stationary_only_when_settled():
+    lim = MotionLimiter(LIMITS, KIN.geometry)
+    assert lim.stationary
+    lim.step(Pose(0.001, 0.0, 0.0))
+    assert not lim.stationary
+    for _ in range(100):
+        lim.step(Pose(0.001, 0.0, 0.0))
+    assert lim.stationary
+    lim.step(Pose(0.001, math.nan, 0.0))  # non-finite: hold the last target
+    assert lim.stationary and lim.output == Pose(0.001, 0.0, 0.0)
+
+
+edge_value = st.one_of(
+    st.sampled_from(EDGE_VALUES),
+    st.floats(-0.3, 0.3),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e308]),
+)
+
+
+@st.composite
+def target_runs(draw):
+    """Targets held for a few frames each: jumps to the edges and corners, reversals, garbage."""
+    out = []
+    for _ in range(draw(st.integers(1, 12))):
+        pose = Pose(draw(edge_value), draw(edge_value), draw(edge_value))
+        out += [pose] * draw(st.integers(1, 60))
+    return out
+
+
+@settings(max_examples=120, deadline=None)
+@given(target_runs(), st.sampled_from([Pose(0.0, 0.0, 0.0), Pose(0.1, -0.05, 0.15), Pose(-0.07, 0.1, -0.17)]))
+def test_limiter_holds_every_bound_for_jumps_to_the_edges_and_reversals(targets, start):
+    lim, poses, frames = run_limiter(targets, start=start)
+    check_float_poses(poses, LIMITS, lim.region)
+    check_frames(frames, LIMITS, KIN)
+
+
+@settings(max_examples=60, deadline=None)
+@given(target_runs(), st.floats(1.0, 30.0), st.floats(5.0, 300.0), st.floats(50.0, 3000.0), st.floats(2.0, 9.0))
+def test_limiter_holds_narrower_limits_for_jumps_to_the_edges(targets, rate, accel, jerk, roll):
+    limits = EnvelopeLimits(
+        rate_max_deg_s=rate, accel_max_deg_s2=accel, jerk_max_deg_s3=jerk, roll_max_deg=roll, front_travel_deg=15.0
+    )
+    lim, poses, frames = run_limiter(targets, limits)
+    check_float_poses(poses, limits, lim.region)
+    check_frames(frames, limits, KIN)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-0.12, 0.12), st.floats(-0.006, 0.006), st.floats(-1.0, 1.0), st.integers(0, 2))
+def test_braking_path_is_the_iterated_braking_law_and_its_tail_stays_inside(x, d1, d2_frac, axis):
+    """The proof's two facts about B: _path iterates _brake bit for bit; a B step keeps it safe."""
+    lim = MotionLimiter(LIMITS, KIN.geometry)
+    d2 = d2_frac * lim._a
+    summary = lim._path(axis, x, d1, d2)
+    # Reference iteration through the method.
+    xs, v, a, ok = [x], d1, d2, None
+    for _ in range(lim._kmax):
+        if v == 0.0 and a == 0.0:
+            ok = True
+            break
+        a = lim._brake(v, a)
+        v = v + a
+        xs.append(xs[-1] + v)
+    if summary is None:
+        return
+    assert ok
+    assert summary[2] == xs[-1]  # same rest point, bit for bit
+    assert summary[0] == max(abs(p) for p in xs)
+    b = lim._brake(d1, d2)
+    tail = lim._path(axis, x + (d1 + b), d1 + b, b)
+    assert tail is not None
+    assert tail[0] <= summary[0] and tail[1] <= summary[1] and tail[2] == summary[2]
