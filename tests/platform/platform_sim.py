@@ -48,7 +48,7 @@ class IdealPlant:
                 self.targets[ch] = v
             by_channel = dict(decoded)
             kin = self.core.kinematics
-            self.frames.append((now_ns, tuple(by_channel[m.channel] for m in kin.motors)))  # type: ignore[arg-type]
+            self.frames.append((now_ns, tuple(by_channel[m.channel] for m in kin.motors)))
         replies = b""
         if smc3.FEEDBACK_POLL in out.serial:
             replies += b"".join(

@@ -196,7 +196,7 @@ def test_estop_stops_in_a_controlled_way_and_latches():
 @st.composite
 def core_streams(draw):
     n = draw(st.integers(50, 400))
-    items = []
+    items: list[tuple[list[float], int | None] | None] = []
     for _ in range(n):
         kind = draw(st.sampled_from(["good"] * 6 + ["none", "nasty", "seq"]))
         if kind == "none":

@@ -33,7 +33,7 @@ seqs = st.one_of(st.integers(-10, 10**6), st.sampled_from([2**63, -(2**63), 2**2
 def streams(draw):
     """(frame index, command or None) for a run of frames, with nasty values and timing."""
     n = draw(st.integers(20, 250))
-    out = []
+    out: list[tuple[int, int, list[float]] | None] = []
     seq = 0
     for _ in range(n):
         kind = draw(st.sampled_from(["good", "good", "good", "none", "nasty", "seq", "stale"]))
@@ -145,7 +145,7 @@ def test_rejections_are_counted_and_hold_without_jump():
         (PoseCommand(1, now, 0, 0, 0), RejectReason.DUPLICATE),
         (PoseCommand(0, now, 0, 0, 0), RejectReason.OUT_OF_ORDER),
         (PoseCommand(-5, now, 0, 0, 0), RejectReason.MALFORMED),
-        (PoseCommand(7, now, "x", 0, 0), RejectReason.MALFORMED),  # type: ignore[arg-type]
+        (PoseCommand(7, now, "x", 0, 0), RejectReason.MALFORMED),
         (PoseCommand(True, now, 0, 0, 0), RejectReason.MALFORMED),
     ]
     for cmd, reason in cases:
@@ -195,7 +195,7 @@ def test_widening_or_broken_config_is_rejected_at_load(widen):
 def test_limits_are_frozen_and_fingerprinted():
     limits = EnvelopeLimits.from_mapping({"roll_max_deg": 5.0})
     with pytest.raises(AttributeError):
-        limits.roll_max_deg = 20.0  # type: ignore[misc]
+        limits.roll_max_deg = 20.0
     assert limits.fingerprint() != EnvelopeLimits().fingerprint()
 
 
