@@ -188,10 +188,24 @@ def runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
+def merge_runs(spans: list[tuple[int, int]], max_gap: int) -> list[tuple[int, int]]:
+    """Runs separated by fewer than ``max_gap`` samples joined into one."""
+    out: list[tuple[int, int]] = []
+    for a, b in spans:
+        if out and a - out[-1][1] < max_gap:
+            out[-1] = (out[-1][0], b)
+        else:
+            out.append((a, b))
+    return out
+
+
 def count_events(mask: NDArray[np.bool_], dt: float, min_event_s: float, valid: NDArray[np.bool_]) -> EventCount:
+    """Events: runs of flagged samples, gaps shorter than ``min_event_s`` bridged (a signal
+    chattering about a threshold is one event), that last at least ``min_event_s``. Seconds and
+    fraction count the flagged samples themselves."""
     mask = np.asarray(mask, dtype=bool) & valid
     min_len = max(1, math.ceil(min_event_s / dt - 1e-9))
-    events = sum(1 for a, b in runs(mask) if b - a >= min_len)
+    events = sum(1 for a, b in merge_runs(runs(mask), min_len) if b - a >= min_len)
     n_valid = int(np.count_nonzero(valid))
     flagged = int(np.count_nonzero(mask))
     return EventCount(events, flagged * dt, flagged / n_valid if n_valid else math.nan)
@@ -226,7 +240,8 @@ def false_cue_masks(
         }
         if cue_rate is not None and tilt_rate_threshold is not None:
             own = vehicle_rate if vehicle_rate is not None else np.zeros_like(cue_rate)
-            masks["tilt_rate"] = np.abs(cue_rate - own) > tilt_rate_threshold
+            # (1 + 1e-6): a rate limiter set exactly at the threshold is not flagged by rounding
+            masks["tilt_rate"] = np.abs(cue_rate - own) > tilt_rate_threshold * (1.0 + 1e-6)
     return masks
 
 
@@ -246,7 +261,7 @@ class AxisMetrics:
     naad: float
     ref_peak: float  # max |ref|
     cue_peak: float  # max |cue|
-    cue_rate_peak: float  # max |d cue/dt|, deg/s (tilt axes: tilt rate; yaw: yaw acceleration deg/s²)
+    cue_rate_peak: float  # max |d cue/dt|: tilt axes the tilt rate, deg/s; yaw the yaw acceleration, deg/s²
     false_cues: dict[str, EventCount] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -378,7 +393,7 @@ SIDE_BY_SIDE_METRICS: tuple[tuple[str, str, int], ...] = (
     ("gain", "gain", 0),
     ("rmse", "RMSE", -1),
     ("naad", "NAAD", -1),
-    ("cue_rate_peak", "peak cue rate (deg/s)", -1),
+    ("cue_rate_peak", "peak cue rate (deg/s; yaw deg/s²)", -1),
     *((f"false_cues.{c}.events", f"false cues: {c.replace('_', ' ')} (events)", -1) for c in FALSE_CUE_CLASSES),
 )
 

@@ -18,6 +18,7 @@ from drivesim.services.cueing.analysis import (
     false_cue_masks,
     fit_gain,
     lagged_correlation,
+    merge_runs,
     naad,
     pearson,
     rate,
@@ -141,6 +142,13 @@ def test_runs_and_event_counting_with_a_minimum_duration() -> None:
     valid[:50] = False
     ev = count_events(mask, DT, 0.1, valid)
     assert ev.events == 1 and ev.seconds == pytest.approx(0.10) and ev.fraction == pytest.approx(0.2)
+    # A cue chattering about the threshold (on 40 ms, off 20 ms, for 0.6 s) is one event.
+    chatter = np.zeros(100, dtype=bool)
+    for start in range(10, 70, 6):
+        chatter[start : start + 4] = True
+    ev = count_events(chatter, DT, 0.1, np.ones(100, dtype=bool))
+    assert len(runs(chatter)) == 10 and ev.events == 1 and ev.seconds == pytest.approx(0.4)
+    assert merge_runs([(0, 2), (5, 9), (30, 31)], 10) == [(0, 9), (30, 31)]
 
 
 def test_false_cue_classes_on_constructed_cases() -> None:
