@@ -35,6 +35,7 @@ EXTENSIONS: list[str] = [
     "drivesim.services.recorder.cli",
     "drivesim.services.experiment.console",
     "drivesim.services.platform.cli",
+    "drivesim.services.cueing.analyze_cli",
 ]
 
 
