@@ -4,6 +4,15 @@ The embedded default runs it in its own process so the platform service reaches 
 pyserial exactly as it would reach the real control box, and so the seat's emulated position
 survives a platform restart. Its control queryable injects faults: ``unplug``, ``replug``,
 ``stuck`` {motor, on}, ``miswired`` {motor, on}, ``garbage`` {hex}; ``state`` reports the motors.
+
+``frames`` {since_index, max} reads back what the "hardware" executed, for tests: the target
+updates the firmware received, one entry per host write of all three channels, as
+``[time_s, A, B, C]`` (emulator monotonic seconds of the first of the three frames, then the
+counts by channel letter; map them to motors with the kinematics' ``motor.channel``). At most
+``max`` entries (default and ceiling 2000) from index ``since_index`` on; the reply's
+``next_index`` is where to continue, ``total`` how many there are so far, and ``incomplete``
+counts target frames that did not come as part of a full A, B, C triple (never expected from
+the platform service, which writes the three together).
 """
 
 from __future__ import annotations
@@ -14,8 +23,10 @@ from typing import Any
 from drivesim.common.config import Params, param
 from drivesim.common.messages import Message
 from drivesim.common.runtime import ControlError, Core, Inbox
-from drivesim.services.platform.emulator import Smc3Emulator
+from drivesim.services.platform.emulator import ReceivedFrame, Smc3Emulator
 from drivesim.services.platform.service import DEFAULT_PORT
+
+FRAMES_CHUNK = 2000  # writes per `frames` reply (about 60 kB of JSON)
 
 
 @dataclass
@@ -38,6 +49,10 @@ class EmulatorService(Core):
         self.emulator = Smc3Emulator(
             params.link, initial_counts=params.initial_counts, speed_counts_s=params.speed_counts_s
         )
+        self._scanned = 0  # how many of the emulator's received frames are grouped into writes
+        self._writes: list[list[float]] = []  # [time_s, A, B, C] per complete target triple
+        self._partial: dict[str, ReceivedFrame] = {}
+        self._incomplete = 0
 
     def start(self, now_ns: int) -> list[tuple[str, Message]]:
         self.emulator.start()
@@ -70,9 +85,46 @@ class EmulatorService(Core):
                 emu.inject_garbage(bytes.fromhex(str(args.get("hex", "ff00ff"))))
             except ValueError as exc:
                 raise ControlError(f"garbage needs hex bytes: {exc}") from None
+        elif op == "frames":
+            return self._frames(args)
         elif op != "state":
-            raise ControlError(f"unknown operation {op!r}; emulator knows unplug, replug, stuck, miswired, garbage")
+            raise ControlError(
+                f"unknown operation {op!r}; emulator knows unplug, replug, stuck, miswired, garbage, state, frames"
+            )
         return self.status_detail()
+
+    def _frames(self, args: dict[str, Any]) -> dict[str, Any]:
+        try:
+            since = int(args.get("since_index", 0))
+            limit = int(args.get("max", FRAMES_CHUNK))
+        except (TypeError, ValueError) as exc:
+            raise ControlError(f"frames needs integer since_index and max: {exc}") from None
+        if since < 0 or limit < 1:
+            raise ControlError("frames needs since_index >= 0 and max >= 1")
+        self._group_writes()
+        chunk = self._writes[since : since + min(limit, FRAMES_CHUNK)]
+        return {
+            "frames": [list(w) for w in chunk],
+            "next_index": since + len(chunk),
+            "total": len(self._writes),
+            "incomplete": self._incomplete,
+        }
+
+    def _group_writes(self) -> None:
+        """Fold newly received target frames into whole writes (A, B and C each once)."""
+        received = self.emulator.received
+        for f in received[self._scanned :]:
+            if not f.is_target:
+                continue
+            if f.cmd in self._partial:  # a channel again before the triple was whole
+                self._incomplete += len(self._partial)
+                self._partial.clear()
+            self._partial[f.cmd] = f
+            if len(self._partial) == 3:
+                first = min(self._partial.values(), key=lambda g: g.time_s)
+                self._writes.append([first.time_s, *(self._partial[c].value16 for c in "ABC")])
+                self._partial.clear()
+        self._scanned = len(received)
 
     def status_detail(self) -> dict[str, Any]:
         emu = self.emulator
