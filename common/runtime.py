@@ -239,6 +239,8 @@ class ServiceShell:
         self._has_triggers = False
         self._consecutive_errors = 0
         self._alive_events: list[tuple[str, str, bool]] = []
+        self._step_lock = threading.RLock()  # the loop and trigger callbacks both step the core
+        self._exit_code = 0
         self._calls: queue.Queue[Call | None] = queue.Queue()
         self._calls_in_flight = 0
         self._call_results: list[CallResult] = []
@@ -250,8 +252,10 @@ class ServiceShell:
     def _declare(self) -> None:
         self.core.attach(self.bus)
         for name, spec in self.core.inputs().items():
+            # A trigger steps the core right in the subscriber's thread: one thread hand-off
+            # less on the frame path than waking the loop (the loop keeps deadlines and controls).
             self._subs[name] = self.bus.subscriber(
-                spec.topic, spec.mode, waker=self.waker if spec.trigger else None, **spec.values
+                spec.topic, spec.mode, on_message=self._on_trigger if spec.trigger else None, **spec.values
             )
             self._has_triggers |= spec.trigger
         for name, out in self.core.outputs().items():
@@ -263,6 +267,13 @@ class ServiceShell:
             self._has_triggers = True  # a vanished instance must be handled at once
             self.bus.watch_alive(self._on_alive)
         self.bus.declare_alive(self.service, self.instance)
+
+    def _on_trigger(self, _item: Received[Any]) -> None:
+        if self.lifecycle is not Lifecycle.RUNNING or self._stop.is_set():
+            return
+        with self._step_lock:
+            self._step_once(self.clock.now_ns())
+        self.waker.poke()  # the step may have moved the core's next deadline
 
     def _on_alive(self, service: str, instance: str, alive: bool) -> None:
         if service in self.core.watch_services:
@@ -414,10 +425,10 @@ class ServiceShell:
             results, self._call_results = self._call_results, []
         self.inbox.put_call_results(results)
 
-    def _run_controls(self, now_ns: int) -> None:
+    def _run_controls(self, now_ns: int) -> bool:
+        """Apply pending control requests and liveliness changes; True if there were any."""
         with self._pending_lock:
             pending, self._pending = self._pending, []
-        with self._pending_lock:
             alive, self._alive_events = self._alive_events, []
         for service, instance, is_alive in alive:
             self.core.alive_changed(service, instance, is_alive, now_ns)
@@ -426,6 +437,7 @@ class ServiceShell:
         if pending:
             self._publish(self.core.take_outputs())
             self._send_calls()
+        return bool(pending or alive)
 
     def request_stop(self) -> None:
         self._stop.set()
@@ -457,37 +469,43 @@ class ServiceShell:
                 seen = self.waker.wait(seen, timeout_ns / 1e9)
             if self._stop.is_set():
                 break
-            now = self.clock.now_ns()
-            self._run_controls(now)
-            if wake is not None and now < wake and not self._has_triggers and not self._results_waiting():
-                continue  # woken early (stop or control); the deadline has not come
-            self._fill_inbox()
-            try:
-                outputs = self.core.step(now, self.inbox)
-                self._consecutive_errors = 0
-            except Exception as exc:
-                self._consecutive_errors += 1
-                self.counters.add("step_errors")
-                self.last_error = f"step: {type(exc).__name__}: {exc}"
-                log.exception("%s step failed", self.service)
-                if self._consecutive_errors >= self.STEP_ERRORS_BEFORE_EXIT:
-                    log.error("%s: %d step failures in a row; exiting", self.service, self._consecutive_errors)
-                    code = 70
-                    break
-                outputs = []
-            finally:
-                self.inbox.clear_step()
-            self._publish(outputs)
-            self._send_calls()
+            with self._step_lock:
+                now = self.clock.now_ns()
+                handled = self._run_controls(now)
+                if wake is not None and now < wake and not handled and not self._results_waiting():
+                    continue  # woken early (a trigger moved the deadline); it has not come yet
+                self._step_once(now)
         self.lifecycle = Lifecycle.STOPPING
-        try:
-            self._publish(self.core.stop(self.clock.now_ns()))
-            self._send_calls()
-        except Exception:
-            log.exception("%s stop failed", self.service)
-        self._run_controls(self.clock.now_ns())
+        with self._step_lock:
+            try:
+                self._publish(self.core.stop(self.clock.now_ns()))
+                self._send_calls()
+            except Exception:
+                log.exception("%s stop failed", self.service)
+            self._run_controls(self.clock.now_ns())
         self._finish_calls(timeout_s=5.0)
-        return code
+        return code or self._exit_code
+
+    def _step_once(self, now: int) -> None:
+        """Fill the inbox, step the core once, publish; the caller holds the step lock."""
+        self._fill_inbox()
+        try:
+            outputs = self.core.step(now, self.inbox)
+            self._consecutive_errors = 0
+        except Exception as exc:
+            self._consecutive_errors += 1
+            self.counters.add("step_errors")
+            self.last_error = f"step: {type(exc).__name__}: {exc}"
+            log.exception("%s step failed", self.service)
+            if self._consecutive_errors >= self.STEP_ERRORS_BEFORE_EXIT:
+                log.error("%s: %d step failures in a row; exiting", self.service, self._consecutive_errors)
+                self._exit_code = 70
+                self.request_stop()
+            outputs = []
+        finally:
+            self.inbox.clear_step()
+        self._publish(outputs)
+        self._send_calls()
 
 
 def install_stop_signals(shell_stop: Callable[[], None]) -> None:

@@ -312,6 +312,7 @@ class PlatformCore:
         self.commanded_pose: Pose | None = None
         self._emitting = False
         self._next_frame_ns = now_ns
+        self._unwritten = False  # a fresh command is waiting for its write slot
         self._park_fast = False
         self.limited_pose: Pose | None = None
         self.motor_targets: tuple[int, int, int] | None = None
@@ -401,6 +402,10 @@ class PlatformCore:
 
     # -- the tick -------------------------------------------------------------------------------
 
+    def next_write_ns(self) -> int | None:
+        """When a command that arrived too soon may be written (None: nothing waiting)."""
+        return self._next_frame_ns if self._unwritten and self._emitting else None
+
     def step(self, now_ns: int, command: PoseCommand | None = None) -> CoreOutput:
         fresh = command is not None and self.gate.check(now_ns, command) is None
         if command is not None and fresh:
@@ -427,14 +432,19 @@ class PlatformCore:
         # picture); without commands (soft start, parking) the ticks pace the frames. While
         # following a live stream, a tick writes only if the stream is a whole period late, so
         # a tick never takes the slot the next command should have.
+        # A command that came too soon after the last write waits for its slot (see
+        # next_write_ns) rather than being dropped.
+        if fresh:
+            self._unwritten = True
         due = now_ns >= self._next_frame_ns
-        if due and self.mode in (Mode.SOFT_START, Mode.ACTIVE) and not fresh:
+        if due and self.mode in (Mode.SOFT_START, Mode.ACTIVE) and not self._unwritten:
             due = now_ns >= self._next_frame_ns + self._frame_ns
         if self._emitting and self.link_ok and due:
             self._frame(now_ns)
             if self.motor_targets is not None:
                 out += smc3.encode_targets(channel_targets(self.motor_targets, self.kinematics))
             self._next_frame_ns = now_ns + self._frame_ns
+            self._unwritten = False
         if self.link_ok:
             if now_ns >= self._next_poll_ns:
                 out += smc3.FEEDBACK_POLL + smc3.STATUS_POLL

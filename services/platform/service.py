@@ -46,6 +46,7 @@ log = logging.getLogger("drivesim.platform")
 DEFAULT_PORT = "/tmp/drivesim-smc3"  # where the embedded default's emulator links its pty
 STOP_PARK_BUDGET_NS = 900_000_000
 _MODE = {m.value: PlatformMode(m.value) for m in Mode}
+_FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
 
 
 @dataclass
@@ -189,7 +190,8 @@ class PlatformService(Core):
         return out
 
     def next_wakeup_ns(self, now_ns: int) -> int | None:
-        return self._next_tick
+        pending = self.core.next_write_ns() if self.core is not None else None
+        return self._next_tick if pending is None else min(self._next_tick, pending)
 
     # -- the step ----------------------------------------------------------------------------
 
@@ -391,7 +393,8 @@ class PlatformService(Core):
             active_term=self.term,
             crossfade=self._fade_weight(s.time_ns),
             write_stamp_ns=write_ns,
-            command_frame=command.seq if command is not None and write_ns else -1,
+            # The bytes carry the newest accepted command (it may have waited for its slot).
+            command_frame=self._last_command_frame if write_ns and s.mode in _FOLLOWING else -1,
             link_ok=s.link_ok,
             rejected={r.value: n for r, n in s.rejected.items() if n},
         )

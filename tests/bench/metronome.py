@@ -13,7 +13,7 @@ from drivesim.common.config import Params, param
 from drivesim.common.messages import GearSelector, Message, VehicleState
 from drivesim.common.runtime import Core, Inbox, Output
 
-_FLOAT_FIELDS = [name for name, tp in typing.get_type_hints(VehicleState).items() if tp is float]
+FLOAT_FIELDS = [name for name, tp in typing.get_type_hints(VehicleState).items() if tp is float]
 
 
 @dataclass
@@ -38,7 +38,7 @@ class Metronome(Core):
 
     def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
         tick = self.rate.take(now_ns)
-        zero = dict.fromkeys(_FLOAT_FIELDS, 0.0)
+        zero = dict.fromkeys(FLOAT_FIELDS, 0.0)
         msg = VehicleState(
             frame=tick.index, gear=1, gear_selector=GearSelector.DRIVE, lane=0, lap=0, on_road=True,
             held=False, crashed=False, frame_late_ns=tick.late_ns, **zero,

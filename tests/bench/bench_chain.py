@@ -1,0 +1,231 @@
+"""The whole frame chain, measured: physics → cueing → platform → bytes on the serial line.
+
+    python -m tests.bench.bench_chain [--seconds 60] [--rates 90,1000]
+
+Physics, cueing and the platform run as separate processes (the platform on the SMC3
+emulator's pseudo-terminal, through pyserial), joined by a real router. For each physics frame
+the latency is the platform's wall clock when it wrote that frame's bytes minus the wall clock
+when physics started the frame (all on one host, so the two clocks are the same clock).
+
+The floor, in the same run: a raw two-hop Zenoh relay (this process → relay process → this
+process) with the chain's payload sizes, the same QoS and the same rate, doing no work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+
+import zenoh
+
+from drivesim.common.bus import Bus, zenoh_config
+from drivesim.common.config import RigConfig
+from drivesim.common.messages import (
+    ControlRequest,
+    GearSelector,
+    PlatformCommand,
+    PlatformMode,
+    Pose,
+    VehicleState,
+    encode,
+)
+from tests.bench.bench_physics import CONTROLS
+from tests.bench.common import machine, print_table, private_rig, spawn, stop, summary, wait_for
+from tests.bench.metronome import FLOAT_FIELDS
+from tests.conftest import child_env
+
+STAGES = ("physics step + publish", "hop to cueing + cueing step", "hop to platform + write")
+
+
+def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> dict[str, object]:
+    link = os.path.join(tempfile.mkdtemp(prefix="drivesim-bench-"), "smc3")
+    procs = [
+        spawn(args, "run", "emulator", "--set", f'link="{link}"'),
+        spawn(args, "run", "platform", "--set", f'serial_port="{link}"', "--set", f"frame_rate_hz={rate:g}"),
+        spawn(args, "run", "cueing", "--instance", "study"),
+        spawn(args, "run", "physics", "--set", f"rate_hz={rate:g}"),
+    ]
+    try:
+        with Bus.open(cfg, "peer") as bus:
+            vs = bus.subscriber("vehicle_state", "queue", maxlen=2_000_000)
+            cs = bus.subscriber("platform_command", "queue", maxlen=2_000_000, instance="study")
+            ps = bus.subscriber("platform_state", "queue", maxlen=2_000_000)
+            ctl = bus.publisher("controls")
+            if not wait_for(lambda: ps.received > 0 and vs.received > 0, 30):
+                raise RuntimeError("the chain did not start")
+
+            def arm() -> bool:
+                ctl.put(CONTROLS)
+                res = bus.query("control", ControlRequest(op="arm"), service="platform", instance="main")
+                return bool(res.replies) and res.replies[0][1].ok
+
+            if not wait_for(arm, 20):
+                raise RuntimeError("the platform would not arm")
+
+            def active() -> bool:
+                ctl.put(CONTROLS)
+                items = ps.drain()
+                return bool(items) and items[-1].msg.mode is PlatformMode.ACTIVE
+
+            if not wait_for(active, 20):
+                raise RuntimeError("the platform did not become active")
+            vs.drain()
+            ps.drain()
+            cs.drain()
+            starts: dict[int, int] = {}
+            published: dict[int, int] = {}
+            commanded: dict[int, int] = {}
+            writes: dict[int, int] = {}
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                ctl.put(CONTROLS)
+                time.sleep(0.01)
+                for item in vs.drain():
+                    starts[item.msg.frame] = item.msg.frame_start_ns
+                    published[item.msg.frame] = item.msg.stamp_ns
+                for item in cs.drain():
+                    commanded[item.msg.frame] = item.msg.stamp_ns
+                for item in ps.drain():
+                    if item.msg.command_frame >= 0 and item.msg.write_stamp_ns:
+                        writes[item.msg.command_frame] = item.msg.write_stamp_ns
+            status = bus.query("status", service="physics", instance="main").replies
+            physics_missed = status[0][1].detail.get("missed_frames", -1) if status else -1
+    finally:
+        for p in reversed(procs):
+            stop(p)
+    frames = sorted(starts)
+    lat = [(writes[f] - starts[f]) / 1e3 for f in frames if f in writes and starts[f]]
+    span = frames[-1] - frames[0] + 1 if frames else 0
+    ok = [f for f in frames if f in writes and f in commanded and f in published and starts[f]]
+    stages = {
+        "physics step + publish": [(published[f] - starts[f]) / 1e3 for f in ok],
+        "hop to cueing + cueing step": [(commanded[f] - published[f]) / 1e3 for f in ok],
+        "hop to platform + write": [(writes[f] - commanded[f]) / 1e3 for f in ok],
+    }
+    return {
+        "stages": stages,
+        "latency_us": lat,
+        "frames": len(frames),
+        "physics_gaps": span - len(frames),
+        "physics_missed": physics_missed,
+        "not_written": len(frames) - len(lat),
+    }
+
+
+def floor_run(cfg: RigConfig, rate: float, seconds: float) -> list[float]:
+    """Two hops through a relay process with the chain's payload sizes; one-way latency, µs."""
+    prefix = f"drivesim/{cfg.rig}/floor/{uuid.uuid4().hex[:6]}"
+    state_bytes = len(encode(_sample_state()))
+    command_bytes = len(encode(PlatformCommand(pose=Pose(pitch=0.0, roll=0.0, yaw=0.0), instance="study",
+                                               algorithm="study", frame=1, stamp_ns=1, seq=1)))  # fmt: skip
+    relay = subprocess.Popen(
+        [sys.executable, "-m", "tests.bench.relay", cfg.zenoh.router, cfg.rig, f"{prefix}/a", f"{prefix}/b",
+         str(command_bytes)],
+        env=child_env(), stdout=subprocess.PIPE,
+    )  # fmt: skip
+    lat: list[float] = []
+    lock = threading.Lock()
+    try:
+        assert relay.stdout is not None
+        relay.stdout.readline()  # "ready"
+        with zenoh.open(zenoh_config(cfg.zenoh, "peer")) as src, zenoh.open(zenoh_config(cfg.zenoh, "peer")) as sink:
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                _, sent = struct.unpack_from("<qq", sample.payload.to_bytes())
+                with lock:
+                    lat.append((time.time_ns() - sent) / 1e3)
+
+            sink.declare_subscriber(f"{prefix}/b", on_sample)
+            pub = src.declare_publisher(
+                f"{prefix}/a",
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.INTERACTIVE_LOW,
+                express=True,
+            )
+            time.sleep(1.0)  # let the relay's subscription reach us
+            pad = bytes(state_bytes - 16)
+            period = 1.0 / rate
+            next_t = time.monotonic()
+            end = next_t + seconds
+            seq = 0
+            while next_t < end:
+                seq += 1
+                pub.put(struct.pack("<qq", seq, time.time_ns()) + pad)
+                next_t += period
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            time.sleep(0.5)
+    finally:
+        stop(relay)
+    with lock:
+        return list(lat)
+
+
+def _sample_state() -> VehicleState:
+    return VehicleState(
+        frame=123456, gear=3, gear_selector=GearSelector.DRIVE, lane=0, lap=1, on_road=True, held=False,
+        crashed=False, frame_late_ns=123456, frame_start_ns=time.time_ns(),
+        **dict.fromkeys(FLOAT_FIELDS, 12.345678),
+    )  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="seconds per run (default 60)")
+    parser.add_argument("--rates", default="90,1000", help="physics rates, Hz (default 90,1000)")
+    opts = parser.parse_args()
+    print(f"# frame chain benchmark on {machine()}")
+    rows = []
+    stage_rows = []
+    with private_rig() as (cfg, args):
+        for rate in (float(r) for r in opts.rates.split(",")):
+            floor = floor_run(cfg, rate, min(opts.seconds, 30.0))
+            f50, f99, fmax = summary(floor)
+            rows.append([f"floor: 2-hop relay at {rate:g} Hz", len(floor), f50, f99, fmax, "-", "-", "-"])
+            res = chain_run(cfg, args, rate, opts.seconds)
+            lat = res["latency_us"]
+            assert isinstance(lat, list)
+            c50, c99, cmax = summary(lat)
+            stages = res["stages"]
+            assert isinstance(stages, dict)
+            stage_rows.append(
+                [f"{rate:g} Hz", *(f"{summary(stages[s])[0]:.0f} / {summary(stages[s])[1]:.0f}" for s in STAGES)]
+            )
+            frames = res["frames"]
+            assert isinstance(frames, int)
+            missed = res["physics_gaps"]
+            assert isinstance(missed, int)
+            rows.append(
+                [
+                    f"chain at {rate:g} Hz",
+                    len(lat),
+                    c50,
+                    c99,
+                    cmax,
+                    f"{missed} ({100 * missed / max(1, frames):.2f} %)",
+                    res["not_written"],
+                    f"{c50 / f50:.2f}×" if f50 == f50 and f50 > 0 else "-",
+                ]
+            )
+    print_table(
+        "Where the time goes (p50 / p99 µs per stage, stamps taken by each process)",
+        ["rate", *STAGES],
+        stage_rows,
+    )
+    print_table(
+        "Frame start in physics → bytes written on the serial line (µs)",
+        ["what", "frames", "p50", "p99", "max", "missed physics frames", "frames not written", "p50 / floor"],
+        rows,
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,46 @@
+"""The floor for the frame chain: a raw two-hop Zenoh relay with the chain's payload sizes.
+
+    python -m tests.bench.relay ROUTER RIG IN_KEY OUT_KEY OUT_BYTES
+
+Receives on IN_KEY and, for each sample, puts OUT_BYTES bytes on OUT_KEY whose first 16 bytes
+are copied from the input (the sender's sequence number and wall stamp). Same session mode
+(peer), QoS and express flags as the real chain, no decoding and no work: what is left is the
+cost of Zenoh, the processes and the machine.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+import zenoh
+
+from drivesim.common.bus import zenoh_config
+from drivesim.common.config import RigConfig
+
+
+def main(argv: list[str]) -> int:
+    router, rig, in_key, out_key, out_bytes = argv[0], argv[1], argv[2], argv[3], int(argv[4])
+    cfg = RigConfig().with_overrides(rig=rig, router=router)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    pad = bytes(max(0, out_bytes - 16))
+    with zenoh.open(zenoh_config(cfg.zenoh, "peer")) as session:
+        pub = session.declare_publisher(
+            out_key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True
+        )
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            pub.put(sample.payload.to_bytes()[:16] + pad)
+
+        session.declare_subscriber(in_key, on_sample)
+        print("ready", flush=True)
+        while not stop.wait(0.2):
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
