@@ -36,6 +36,7 @@ EXTENSIONS: list[str] = [
     "drivesim.services.experiment.console",
     "drivesim.services.platform.cli",
     "drivesim.services.cueing.analyze_cli",
+    "drivesim.services.demo",
 ]
 
 

@@ -1,0 +1,69 @@
+"""`drivesim demo` end to end, on a protocol shortened to seconds: every service of the embedded
+default starts, the experiment runs from an answers file, and the run ends with a recording,
+results, the SSQ report and figure, and the cueing analysis where the summary says."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from tests.conftest import child_env, free_port
+
+pytestmark = pytest.mark.slow
+
+PROTOCOL = """\
+name = "tiny"
+description = "3 s familiarisation and a final SSQ: the demo's plumbing in seconds"
+
+[[phase]]
+name = "familiarise"
+kind = "familiarise"
+duration_s = 3.0
+car = "hold"
+platform = "hold"
+
+[[phase]]
+name = "post"
+kind = "post_exposure"
+location = "standing"
+"""
+
+
+def test_demo_runs_every_service_and_says_where_everything_is(tmp_path: Path) -> None:
+    protocol = tmp_path / "tiny.toml"
+    protocol.write_text(PROTOCOL)
+    out = tmp_path / "run"
+    router = f"tcp/127.0.0.1:{free_port()}"
+    done = subprocess.run(
+        [sys.executable, "-m", "drivesim.services.cli", "demo", "--out", str(out), "--protocol", str(protocol),
+         "--router", router, "--rig", f"demo{free_port()}"],
+        env=child_env(), capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "drivesim demo finished" in done.stdout
+
+    session = json.loads(next((out / "results").glob("*/s*/session.json")).read_text())
+    assert session["participant"] == "DEMO"
+    csv_rows = next((out / "results").glob("*/s*/ssq.csv")).read_text().strip().splitlines()
+    assert len(csv_rows) == 2  # header + the post-exposure SSQ
+    assert (out / "report" / "report.md").exists()
+    assert list((out / "report").glob("*.png"))
+
+    recordings = sorted((out / "recordings").glob("*.mcap"))
+    assert recordings, "no recording was closed"
+    topics: set[str] = set()
+    for path in recordings:
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+            assert summary is not None
+            topics |= {c.topic for c in summary.channels.values()}
+    for key in ("physics/state", "input/controls", "cueing/study/command", "platform/state"):
+        assert any(t.endswith(key) for t in topics), (key, topics)
+    assert (out / "fidelity" / "fidelity.md").exists()
+    for where in ("recording", "results", "SSQ report", "cueing analysis"):
+        assert where in done.stdout
