@@ -23,7 +23,6 @@ jolt the driver feels). Its slope is never above 1, so it never makes a motion f
 
 from __future__ import annotations
 
-import importlib
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -32,6 +31,7 @@ from typing import Any, ClassVar
 
 from drivesim.common.config import Params
 from drivesim.common.messages import Pose, VehicleState
+from drivesim.common.plugins import load_class
 
 GRAVITY = 9.80665  # m/s²
 
@@ -278,18 +278,7 @@ ALGORITHMS: dict[str, str] = {
 
 def load_algorithm(name: str) -> type[CueingAlgorithm]:
     """A registered algorithm name, or ``module:Class`` of a lab's own plugin, to its class."""
-    path = ALGORITHMS.get(name, name)
-    if ":" not in path:
-        raise LookupError(f"no cueing algorithm named {name!r} (known: {', '.join(ALGORITHMS)}); or give module:Class")
-    module_name, _, attr = path.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise LookupError(f"cannot import {module_name!r} for cueing algorithm {name!r}: {exc}") from None
-    cls = getattr(module, attr, None)
-    if not (isinstance(cls, type) and issubclass(cls, CueingAlgorithm)):
-        raise LookupError(f"{path} is not a CueingAlgorithm subclass")
-    return cls
+    return load_class(name, ALGORITHMS, CueingAlgorithm, "cueing algorithm")
 
 
 def last_or_none(states: Sequence[VehicleState]) -> VehicleState | None:

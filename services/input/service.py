@@ -30,7 +30,7 @@ from drivesim.common.runtime import Core, Inbox, Input, Output
 from drivesim.services.input.processing import DeviceReading, LowPass, Mapper, VibrationCurve
 from drivesim.services.input.profile import MappingProfile, ProfileError, load_profile
 from drivesim.services.input.scripted import DriverStyle, ScriptedDriver
-from drivesim.services.physics.track import Track, TrackSpecError, load_track, study_track
+from drivesim.services.physics.service import track_for
 from drivesim.services.physics.vehicle import VehicleParams
 
 _GEAR = {"D": GearSelector.DRIVE, "N": GearSelector.NEUTRAL, "R": GearSelector.REVERSE}
@@ -141,15 +141,6 @@ def _load_profile(name: str) -> MappingProfile:
         raise ConfigError(str(exc), "profile") from None
 
 
-def _load_track(path: str) -> Track:
-    if not path:
-        return study_track()
-    try:
-        return load_track(path)
-    except (OSError, TrackSpecError) as exc:
-        raise ConfigError(f"cannot load the track: {exc}", "track") from None
-
-
 def make_backend(p: InputParams, profile: MappingProfile) -> DeviceBackend:
     if p.backend == "sdl":
         from drivesim.services.input.sdl_backend import SdlBackend
@@ -174,7 +165,7 @@ class InputService(Core):
         self.backend: DeviceBackend | None = None
         self.mapper: Mapper | None = None
         if p.backend == "scripted":
-            self.driver = ScriptedDriver(_load_track(p.track), VehicleParams(), p.style())
+            self.driver = ScriptedDriver(track_for(p.track), VehicleParams(), p.style())
         else:
             profile = _load_profile(p.profile)
             try:

@@ -59,7 +59,8 @@ class PhysicsParams(Params):
             raise ConfigError(str(exc), "vehicle") from None
 
 
-def _load_track(path: str) -> Track:
+def track_for(path: str) -> Track:
+    """The track a ``track`` parameter names: a TOML file, or '' for the study's highway."""
     if not path:
         return study_track()
     try:
@@ -142,7 +143,7 @@ class PhysicsService(Core):
         super().__init__(params, instance)
         p: PhysicsParams = self.p
         self.sim = PhysicsCore(
-            _load_track(p.track), VehicleParams.from_dict(p.vehicle), distance=p.start_distance, lane=p.start_lane
+            track_for(p.track), VehicleParams.from_dict(p.vehicle), distance=p.start_distance, lane=p.start_lane
         )
         self.dt = 1.0 / p.rate_hz
         self.rate: RateKeeper | None = None
