@@ -17,6 +17,7 @@ from drivesim.common.messages import (
     Controls,
     ExperimentState,
     Message,
+    OperatorAction,
     ParamChange,
     PhysicsEvent,
     PlatformCommand,
@@ -174,6 +175,11 @@ TOPICS: tuple[Topic, ...] = (
         "experiment_ssq", "experiment/ssq", SsqRecord, Kind.PUB, None, _RECORD, True,
         ("experiment",), ("viewer", "operator"),
         "Each completed SSQ administration: raw answers, subscale and total scores, lap and crash context.",
+    ),
+    Topic(
+        "operator_actions", "viewer/actions", OperatorAction, Kind.PUB, None, _RECORD, True,
+        ("viewer",), ("recorder",),
+        "Each control the operator used in the viewer (arm, park, e-stop, cueing choice, experiment) and its outcome.",
     ),
     Topic(
         "params", "params/{service}/{instance}", ParamChange, Kind.PUB, None, _RECORD, True,

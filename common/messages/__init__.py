@@ -41,6 +41,7 @@ from drivesim.common.messages.vehicle import (
     VehicleState,
     WheelFeedback,
 )
+from drivesim.common.messages.viewer import OperatorAction
 
 # The message types that travel as top-level payloads; their schemas are snapshotted.
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -58,6 +59,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     RecorderEvent,
     ExperimentState,
     SsqRecord,
+    OperatorAction,
 )
 
 
@@ -83,6 +85,7 @@ __all__ = [
     "JsonValue",
     "Lifecycle",
     "Message",
+    "OperatorAction",
     "ParamChange",
     "PhysicsEvent",
     "PhysicsEventKind",
