@@ -169,6 +169,13 @@ class ZenohSection:
     listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:0"])  # peer listen endpoints
     lease_ms: int = 1000  # link lease: how fast a hung peer is noticed (Zenoh's default is 10 s)
     json5: dict[str, Any] = field(default_factory=dict)  # raw Zenoh config overrides, "a/b" = value
+    # Folder made by `drivesim certs init` (relative to the rig file): mutual TLS and the ACL.
+    # Required as soon as an endpoint leaves loopback; with it every link is tls/.
+    certs: str = ""
+
+    @property
+    def secure(self) -> bool:
+        return bool(self.certs)
 
 
 @dataclass
@@ -176,6 +183,7 @@ class RigConfig:
     rig: str = DEFAULT_RIG
     profile: str = "embedded"
     zenoh: ZenohSection = field(default_factory=ZenohSection)
+    hosts: dict[str, str] = field(default_factory=dict)  # host name in profiles -> its address
     services: dict[str, dict[str, Any]] = field(default_factory=dict)  # raw tables, validated by services
     source: str = "<built-in defaults>"
     text: str = ""  # the file's text, for locating errors
@@ -196,6 +204,7 @@ class RigConfig:
             out.rig = check_name(rig, "rig")
         if router:
             _check_endpoint(router, "--router")
+            _check_security(out.zenoh, router, "--router")
             out.zenoh.router = router
         return out
 
@@ -204,6 +213,7 @@ class RigConfig:
             "rig": self.rig,
             "profile": self.profile,
             "zenoh": dataclasses.asdict(self.zenoh),
+            "hosts": dict(self.hosts),
             "services": self.services,
         }
 
@@ -217,7 +227,36 @@ def _check_endpoint(value: Any, key: str) -> str:
     return value
 
 
-_TOP_KEYS = {"rig", "profile", "zenoh", "services"}
+def endpoint_host(endpoint: str) -> str:
+    """The address of a tcp/tls/... endpoint ('tls/10.0.0.1:7447' -> '10.0.0.1')."""
+    rest = endpoint.partition("/")[2].split("#")[0].split("?")[0]
+    return rest.rpartition(":")[0].strip("[]") if ":" in rest else rest
+
+
+def is_loopback(endpoint: str) -> bool:
+    if endpoint.startswith("unixsock-stream/"):
+        return True
+    host = endpoint_host(endpoint)
+    return host == "localhost" or host == "::1" or host.startswith("127.")
+
+
+def _check_security(z: ZenohSection, endpoint: str, key: str) -> None:
+    """Plain links only on loopback; beyond it, mutual TLS with the rig's certificates."""
+    tls = endpoint.startswith("tls/")
+    if not is_loopback(endpoint) and not tls:
+        raise ConfigError(
+            f"{endpoint!r} leaves loopback without TLS; plain links beyond loopback are refused. "
+            f"Use tls/{endpoint_host(endpoint) or 'HOST'}:PORT and [zenoh] certs (see drivesim certs init)",
+            key,
+        )
+    if tls and not z.secure:
+        raise ConfigError("a tls/ endpoint needs [zenoh] certs = DIR (made by drivesim certs init)", key)
+    if z.secure and not tls:
+        raise ConfigError(f"{endpoint!r}: with [zenoh] certs every link is tls/ (mutual TLS)", key)
+
+
+_HOST_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9.\-:]*$")
+_TOP_KEYS = {"rig", "profile", "zenoh", "hosts", "services"}
 
 
 def parse_rig(text: str, source: str = "<string>") -> RigConfig:
@@ -276,9 +315,36 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
                     raise ConfigError("expected an integer from 100 to 60000", path)
             elif key == "json5" and not isinstance(value, dict):
                 raise ConfigError("expected a table of Zenoh config paths", path)
+            elif key == "certs":
+                if not isinstance(value, str) or not value:
+                    raise ConfigError("expected the folder made by drivesim certs init", path)
+                folder = Path(value)
+                if not folder.is_absolute() and source not in ("<string>", "<built-in defaults>"):
+                    value = str(Path(source).resolve().parent / folder)
         except ConfigError as exc:
             raise fail(exc.reason, path) from None
         setattr(cfg.zenoh, key, value)
+    for key, endpoints in (("router", [cfg.zenoh.router]), ("listen", cfg.zenoh.listen)):
+        for endpoint in endpoints:
+            try:
+                _check_security(cfg.zenoh, endpoint, f"zenoh.{key}")
+            except ConfigError as exc:
+                if key == "listen" and cfg.zenoh.secure and is_loopback(endpoint):
+                    continue  # peer listen endpoints are not used on a secure rig (services are clients)
+                raise fail(exc.reason, f"zenoh.{key}") from None
+
+    hosts = data.get("hosts", {})
+    if not isinstance(hosts, dict):
+        raise fail("expected a table of host = address, e.g. box = \"192.168.50.2\"", "hosts")
+    for name, address in hosts.items():
+        path = f"hosts.{name}"
+        try:
+            check_name(name, "host")
+        except ValueError as exc:
+            raise fail(str(exc), path) from None
+        if not isinstance(address, str) or not _HOST_RE.match(address):
+            raise fail(f"{address!r} is not an IP address or host name", path)
+    cfg.hosts = dict(hosts)
 
     services = data.get("services", {})
     if not isinstance(services, dict) or not all(isinstance(v, dict) for v in services.values()):

@@ -36,8 +36,8 @@ RIG = """\
 name = "lab2"
 
 [zenoh]
-router = "tcp/192.168.10.2:7447"
-mode = "client"
+router = "tls/192.168.10.2:7447"
+certs = "/etc/drivesim/certs"
 
 [services.demo]
 lane = 2
@@ -47,7 +47,7 @@ rate_hz = 5000
 
 def test_service_table_errors_name_file_line_and_key() -> None:
     cfg = parse_rig(RIG, "lab.toml")
-    assert cfg.rig == "lab2" and cfg.zenoh.mode == "client"
+    assert cfg.rig == "lab2" and cfg.zenoh.secure
     with pytest.raises(ConfigError) as err:
         DemoParams.from_mapping(cfg.service_table("demo"), where="services.demo")
     located = cfg.error(err.value)
@@ -64,6 +64,11 @@ def test_service_table_errors_name_file_line_and_key() -> None:
         ("[zenoh]\nrouterr = 1\n", 2, "unknown key"),
         ("\n\nbogus = 1\n", 3, "bogus: unknown key"),
         ("[zenoh\n", 1, "not valid TOML"),
+        ('[zenoh]\nrouter = "tcp/10.1.0.1:7447"\n', 2, "plain links beyond loopback are refused"),
+        ('[zenoh]\n\nlisten = ["tcp/0.0.0.0:0"]\n', 3, "zenoh.listen: 'tcp/0.0.0.0:0' leaves loopback"),
+        ('[zenoh]\nrouter = "tls/10.1.0.1:7447"\n', 2, "needs [zenoh] certs"),
+        ('[zenoh]\ncerts = "c"\n', 1, "every link is tls/"),
+        ('[hosts]\npc = "10.1.0.1"\nbox = "no such"\n', 3, "hosts.box: 'no such' is not an IP address"),
     ],
 )
 def test_rig_file_errors(text: str, line: int, words: str) -> None:
