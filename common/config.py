@@ -204,7 +204,7 @@ class RigConfig:
             out.rig = check_name(rig, "rig")
         if router:
             _check_endpoint(router, "--router")
-            _check_security(out.zenoh, router, "--router")
+            check_link_security(out.zenoh, router, "--router")
             out.zenoh.router = router
         return out
 
@@ -240,7 +240,7 @@ def is_loopback(endpoint: str) -> bool:
     return host == "localhost" or host == "::1" or host.startswith("127.")
 
 
-def _check_security(z: ZenohSection, endpoint: str, key: str) -> None:
+def check_link_security(z: ZenohSection, endpoint: str, key: str) -> None:
     """Plain links only on loopback; beyond it, mutual TLS with the rig's certificates."""
     tls = endpoint.startswith("tls/")
     if not is_loopback(endpoint) and not tls:
@@ -327,7 +327,7 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
     for key, endpoints in (("router", [cfg.zenoh.router]), ("listen", cfg.zenoh.listen)):
         for endpoint in endpoints:
             try:
-                _check_security(cfg.zenoh, endpoint, f"zenoh.{key}")
+                check_link_security(cfg.zenoh, endpoint, f"zenoh.{key}")
             except ConfigError as exc:
                 if key == "listen" and cfg.zenoh.secure and is_loopback(endpoint):
                     continue  # peer listen endpoints are not used on a secure rig (services are clients)
