@@ -173,7 +173,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     core = build_core(core_cls, cfg, args.instance, overrides)
     setup_logging(f"{core.service}/{core.instance}", args.log)
     role = args.mode or cfg.zenoh.mode
-    with Bus.open(cfg, role) as bus:
+    # On a secured rig the session presents the service's own certificate (CN = service name).
+    with Bus.open(cfg, role, identity=core.service) as bus:
         return run_core(core, bus, SystemClock())
 
 
