@@ -37,6 +37,7 @@ EXTENSIONS: list[str] = [
     "drivesim.services.platform.cli",
     "drivesim.services.cueing.analyze_cli",
     "drivesim.services.demo",
+    "drivesim.services.certs",
 ]
 
 
