@@ -5,8 +5,10 @@ encodings and key layout come from one place. Payloads that fail validation are 
 key, logged (rate-limited) and dropped; a subscriber never raises into Zenoh's threads.
 
 Sessions are opened loopback-only with multicast scouting off: nothing on the lab network
-joins by accident. Use the bus as a context manager so the session is closed on every exit
-path (a Zenoh session with live callbacks otherwise keeps the process from exiting).
+joins by accident. A rig that leaves loopback runs mutual TLS with one certificate per
+identity and an ACL on the router (``common/security.py``). Use the bus as a context manager
+so the session is closed on every exit path (a Zenoh session with live callbacks otherwise
+keeps the process from exiting).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import zenoh
 from drivesim.common.clock import Clock, SystemClock
 from drivesim.common.config import RigConfig, ZenohSection
 from drivesim.common.messages import DecodeError, Message, decode, encode, wire_encoding
+from drivesim.common.security import OPERATOR, tls_config
 from drivesim.common.topics import Congestion, Kind, Topic, rig_prefix, topic
 
 log = logging.getLogger("drivesim.bus")
@@ -45,13 +48,24 @@ _PRIORITY = {
 _CONGESTION = {Congestion.DROP: zenoh.CongestionControl.DROP, Congestion.BLOCK: zenoh.CongestionControl.BLOCK}
 
 
-def zenoh_config(z: ZenohSection, role: Role, listen: list[str] | None = None) -> zenoh.Config:
+def zenoh_config(
+    z: ZenohSection,
+    role: Role,
+    listen: list[str] | None = None,
+    identity: str = OPERATOR,
+    acl: dict[str, Any] | None = None,
+) -> zenoh.Config:
     """Build a Zenoh config for one process of the rig.
 
     - router: listens on the rig's router endpoint;
     - peer: connects to the router and listens on loopback, so peers on one host link directly;
     - client: one link to the router (the embedded box, or any remote tool).
+
+    With ``[zenoh] certs`` the link is mutual TLS as ``identity`` (the certificate's CN), peers
+    join as clients (every sample then passes the router, which enforces ``acl``).
     """
+    if z.secure and role == "peer":
+        role = "client"
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(role))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -66,6 +80,12 @@ def zenoh_config(z: ZenohSection, role: Role, listen: list[str] | None = None) -
         conf.insert_json5("connect/timeout_ms", "-1" if role == "peer" else "5000")
         peer_listen = listen if listen is not None else (z.listen if role == "peer" else [])
         conf.insert_json5("listen/endpoints", json.dumps(peer_listen))
+    if z.secure:
+        conf.insert_json5("transport/link/tls", json.dumps(tls_config(z.certs, role, identity)))
+        if role == "router":
+            if acl is None:
+                raise ValueError("a secured router needs its access-control list")
+            conf.insert_json5("access_control", json.dumps(acl))
     for path, value in z.json5.items():
         conf.insert_json5(path, json.dumps(value))
     return conf
@@ -335,8 +355,12 @@ class Bus:
         role: Role = "peer",
         clock: Clock | None = None,
         listen: list[str] | None = None,
+        identity: str = OPERATOR,
+        acl: dict[str, Any] | None = None,
     ) -> Bus:
-        session = zenoh.open(zenoh_config(cfg.zenoh, role, listen))
+        """``identity``: the certificate a secured rig's session presents (a service's name;
+        tools and people are ``operator``). ``acl``: the router's access-control list."""
+        session = zenoh.open(zenoh_config(cfg.zenoh, role, listen, identity, acl))
         return cls(session, cfg.rig, clock)
 
     def __enter__(self) -> Bus:

@@ -11,8 +11,9 @@ import threading
 
 from drivesim.common.bus import Bus
 from drivesim.common.clock import SystemClock
-from drivesim.common.config import RigConfig
+from drivesim.common.config import RigConfig, check_link_security, is_loopback
 from drivesim.common.runtime import Core, ServiceShell, install_stop_signals
+from drivesim.common.security import ROUTER, grants, zenoh_acl
 
 log = logging.getLogger("drivesim.router")
 
@@ -26,9 +27,18 @@ class RouterCore(Core):
 def run_router(cfg: RigConfig, listen: list[str] | None = None) -> int:
     stop = threading.Event()
     install_stop_signals(stop.set)
+    from drivesim.services.registry import SERVICES
+
     endpoints = listen or [cfg.zenoh.router]
-    with Bus.open(cfg, "router", listen=endpoints) as bus:
+    for endpoint in endpoints:
+        check_link_security(cfg.zenoh, endpoint, "--listen")
+    acl = zenoh_acl(grants(cfg.rig, SERVICES)) if cfg.zenoh.secure else None
+    with Bus.open(cfg, "router", listen=endpoints, identity=ROUTER, acl=acl) as bus:
         log.info("router for rig %s listening on %s", cfg.rig, ", ".join(endpoints))
+        if cfg.zenoh.secure:
+            log.info("security on: mutual TLS (certificates in %s), access control deny by default", cfg.zenoh.certs)
+        elif all(is_loopback(e) for e in endpoints):
+            log.info("security off: loopback only, open to every process on this machine")
         shell = ServiceShell(RouterCore(RouterCore.params_type(), "main"), bus, SystemClock())
         worker = threading.Thread(target=shell.run, name="router-shell", daemon=True)
         worker.start()

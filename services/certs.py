@@ -1,0 +1,363 @@
+"""`drivesim certs init DIR` and `drivesim certs check DIR`: the rig's lab CA and certificates.
+
+One certificate per identity (CN = service name, plus ``router`` and ``operator``), all signed
+by a lab CA made here. Every certificate is good for both ends of a TLS link (serverAuth and
+clientAuth) and names every host of the rig file (``[hosts]``, the router's address) and
+loopback, so any identity can also serve. Keys are ECDSA P-256, written PKCS#8 with mode 0600.
+The crypto is the ``cryptography`` package's; nothing here is hand-rolled.
+
+``check`` explains what is wrong with a folder: a missing identity, a certificate from another
+CA, an expired (or not yet valid) one, a key that does not belong to its certificate, a CN that
+is not the identity, a router certificate that does not name the router's address.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import ipaddress
+import os
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cryptography import x509
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from drivesim.common.config import RigConfig, endpoint_host
+from drivesim.common.security import OPERATOR, ROUTER, cert_paths, rig_identities
+
+CA_DAYS = 3650
+LEAF_DAYS = 825
+RENEW_WARNING_DAYS = 30
+CA_KEY_USAGE = dict.fromkeys(
+    ("digital_signature", "content_commitment", "key_encipherment", "data_encipherment", "key_agreement",
+     "encipher_only", "decipher_only"), False,
+) | {"key_cert_sign": True, "crl_sign": True}  # fmt: skip
+
+
+def _now() -> datetime.datetime:
+    return datetime.datetime.now(datetime.UTC)
+
+
+def _name(cn: str) -> x509.Name:
+    return x509.Name(
+        [x509.NameAttribute(NameOID.ORGANIZATION_NAME, "drivesim"), x509.NameAttribute(NameOID.COMMON_NAME, cn)]
+    )
+
+
+def _write(path: Path, data: bytes, private: bool = False) -> None:
+    path.write_bytes(data)
+    if private:
+        path.chmod(0o600)
+
+
+def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+
+
+def _cert_pem(cert: x509.Certificate) -> bytes:
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+def rig_addresses(cfg: RigConfig | None) -> list[str]:
+    """Names and addresses every certificate carries: loopback, the rig's hosts, the router's."""
+    out = ["localhost", "127.0.0.1", "::1"]
+    if cfg is not None:
+        out += list(cfg.hosts.values())
+        out.append(endpoint_host(cfg.zenoh.router))
+    return list(dict.fromkeys(a for a in out if a and a not in ("0.0.0.0", "::")))
+
+
+def _san(addresses: Iterable[str]) -> x509.SubjectAlternativeName:
+    names: list[x509.GeneralName] = []
+    for a in addresses:
+        try:
+            names.append(x509.IPAddress(ipaddress.ip_address(a)))
+        except ValueError:
+            names.append(x509.DNSName(a))
+    return x509.SubjectAlternativeName(names)
+
+
+def make_ca(folder: Path, days: int = CA_DAYS) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = _name("drivesim lab CA")
+    now = _now()
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
+    _write(folder / "ca.key", _key_pem(key), private=True)
+    _write(folder / "ca.pem", _cert_pem(cert))
+    return key, cert
+
+
+def issue(
+    folder: Path,
+    identity: str,
+    ca_key: ec.EllipticCurvePrivateKey,
+    ca_cert: x509.Certificate,
+    addresses: Iterable[str],
+    days: int = LEAF_DAYS,
+    not_before: datetime.datetime | None = None,
+) -> x509.Certificate:
+    key = ec.generate_private_key(ec.SECP256R1())
+    start = not_before or _now() - datetime.timedelta(minutes=5)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(_name(identity))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(start + datetime.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(_san(addresses), critical=False)
+        .add_extension(
+            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False
+        )
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    cert_path, key_path = cert_paths(str(folder), identity)
+    _write(Path(key_path), _key_pem(key), private=True)
+    _write(Path(cert_path), _cert_pem(cert))
+    return cert
+
+
+def init(folder: Path, identities: Iterable[str], addresses: Iterable[str], days: int = LEAF_DAYS) -> list[str]:
+    """Make (or reuse) the lab CA in ``folder`` and issue one certificate per identity."""
+    folder.mkdir(parents=True, exist_ok=True)
+    folder.chmod(0o700)
+    ca_pem, ca_key_path = folder / "ca.pem", folder / "ca.key"
+    if ca_pem.exists() and ca_key_path.exists():
+        ca_cert = x509.load_pem_x509_certificate(ca_pem.read_bytes())
+        loaded = serialization.load_pem_private_key(ca_key_path.read_bytes(), password=None)
+        if not isinstance(loaded, ec.EllipticCurvePrivateKey):
+            raise ValueError(f"{ca_key_path} is not an EC key made by drivesim certs init")
+        ca_key = loaded
+    else:
+        ca_key, ca_cert = make_ca(folder)
+    issued = []
+    addrs = list(addresses)
+    for identity in identities:
+        issue(folder, identity, ca_key, ca_cert, addrs, days)
+        issued.append(identity)
+    return issued
+
+
+# ---------------------------------------------------------------- check
+
+
+@dataclass
+class Finding:
+    identity: str
+    ok: bool
+    text: str
+
+
+def _load_cert(path: Path) -> x509.Certificate:
+    return x509.load_pem_x509_certificate(path.read_bytes())
+
+
+def _public_bytes(key: Any) -> bytes:
+    return bytes(key.public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo))
+
+
+def _verify_signed_by(cert: x509.Certificate, ca: x509.Certificate) -> bool:
+    try:
+        cert.verify_directly_issued_by(ca)
+    except (ValueError, TypeError, InvalidSignature):
+        return False
+    return True
+
+
+def check(folder: Path, identities: Iterable[str], router_address: str = "") -> list[Finding]:
+    """One finding per problem (or one 'ok' per identity)."""
+    found: list[Finding] = []
+    now = _now()
+    ca_path = folder / "ca.pem"
+    if not ca_path.exists():
+        return [Finding("ca", False, f"{ca_path} is missing: run drivesim certs init {folder}")]
+    try:
+        ca = _load_cert(ca_path)
+    except ValueError as exc:
+        return [Finding("ca", False, f"{ca_path} is not a PEM certificate: {exc}")]
+    bc = ca.extensions.get_extension_for_class(x509.BasicConstraints).value if _has(ca, x509.BasicConstraints) else None
+    if bc is None or not bc.ca:
+        found.append(Finding("ca", False, f"{ca_path} is not a CA certificate (no basicConstraints CA:TRUE)"))
+    if ca.not_valid_after_utc < now:
+        found.append(Finding("ca", False, f"the CA expired on {ca.not_valid_after_utc:%Y-%m-%d}: make a new one"))
+    for identity in identities:
+        found.extend(_check_identity(folder, identity, ca, now, router_address if identity == ROUTER else ""))
+    return found
+
+
+def _has(cert: x509.Certificate, ext: type[x509.ExtensionType]) -> bool:
+    try:
+        cert.extensions.get_extension_for_class(ext)
+    except x509.ExtensionNotFound:
+        return False
+    return True
+
+
+def _check_identity(
+    folder: Path, identity: str, ca: x509.Certificate, now: datetime.datetime, address: str
+) -> list[Finding]:
+    cert_path, key_path = (Path(p) for p in cert_paths(str(folder), identity))
+    redo = f"re-issue it: drivesim certs init {folder} --identity {identity}"
+    missing = [p.name for p in (cert_path, key_path) if not p.exists()]
+    if missing:
+        return [Finding(identity, False, f"missing identity: no {' and no '.join(missing)}; {redo}")]
+    try:
+        cert = _load_cert(cert_path)
+    except ValueError as exc:
+        return [Finding(identity, False, f"{cert_path.name} is not a PEM certificate ({exc}); {redo}")]
+    try:
+        key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+    except (ValueError, TypeError) as exc:
+        return [Finding(identity, False, f"{key_path.name} is not an unencrypted PEM private key ({exc}); {redo}")]
+    problems = []
+    cns = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
+    if cns != [identity]:
+        problems.append(f"its CN is {cns} but the ACL knows this identity as {identity!r}")
+    if cert.issuer != ca.subject or not _verify_signed_by(cert, ca):
+        problems.append(f"wrong CA: not signed by {folder / 'ca.pem'} (issuer {cert.issuer.rfc4514_string()})")
+    if cert.not_valid_after_utc < now:
+        problems.append(f"expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC")
+    elif cert.not_valid_before_utc > now:
+        problems.append(f"not valid before {cert.not_valid_before_utc:%Y-%m-%d %H:%M} UTC (check this host's clock)")
+    if _public_bytes(key.public_key()) != _public_bytes(cert.public_key()):
+        problems.append(f"key mismatch: {key_path.name} is not the key of {cert_path.name}")
+    if _has(cert, x509.ExtendedKeyUsage):
+        eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        for usage, what in (
+            (ExtendedKeyUsageOID.CLIENT_AUTH, "clientAuth"),
+            (ExtendedKeyUsageOID.SERVER_AUTH, "serverAuth"),
+        ):
+            if usage not in eku:
+                problems.append(f"extended key usage lacks {what}")
+    if address and not _names_address(cert, address):
+        problems.append(f"does not name {address} (the router's address in the rig file): clients will refuse it")
+    if problems:
+        return [Finding(identity, False, f"{p}; {redo}") for p in problems]
+    left = (cert.not_valid_after_utc - now).days
+    note = f" — renew soon, {left} days left" if left < RENEW_WARNING_DAYS else ""
+    return [Finding(identity, True, f"ok, expires {cert.not_valid_after_utc:%Y-%m-%d}{note}")]
+
+
+def _names_address(cert: x509.Certificate, address: str) -> bool:
+    if not _has(cert, x509.SubjectAlternativeName):
+        return False
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    try:
+        return ipaddress.ip_address(address) in san.get_values_for_type(x509.IPAddress)
+    except ValueError:
+        return address in san.get_values_for_type(x509.DNSName)
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def host_identities(cfg: RigConfig, host: str) -> list[str]:
+    """Identities a host of the rig's profile needs: its services', the router's, the operator's."""
+    from drivesim.services.launcher import load_profile
+
+    profile = load_profile(cfg.profile)
+    if host not in profile.hosts():
+        from drivesim.common.config import ConfigError
+
+        raise ConfigError(f"profile {profile.name} has no host {host!r}; its hosts: {', '.join(profile.hosts())}")
+    names = {p.service for p in profile.processes if p.host == host} | {OPERATOR}
+    if profile.router_host == host:
+        names.add(ROUTER)
+    return sorted(names)
+
+
+def _all_identities() -> list[str]:
+    from drivesim.services.registry import SERVICES
+
+    return rig_identities(SERVICES)
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    from drivesim.services.cli import load_config
+
+    cfg = load_config(args) if (args.config or os.environ.get("DRIVESIM_CONFIG")) else None
+    identities = args.identity or _all_identities()
+    addresses = [*rig_addresses(cfg), *args.san]
+    folder = Path(args.dir)
+    issued = init(folder, identities, addresses, args.days)
+    print(f"{folder}: CA ca.pem, certificates for {', '.join(issued)}")
+    print(f"every certificate names: {', '.join(dict.fromkeys(addresses))}")
+    print("keep ca.key off the rig's machines; copy ca.pem and each host's own NAME.pem/NAME.key to it")
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from drivesim.services.cli import load_config
+
+    cfg = load_config(args) if (args.config or os.environ.get("DRIVESIM_CONFIG")) else None
+    if args.host:
+        if cfg is None:
+            from drivesim.common.config import ConfigError
+
+            raise ConfigError("--host needs the rig file (--config or $DRIVESIM_CONFIG) to know the profile")
+        identities = host_identities(cfg, args.host)
+    else:
+        identities = args.identity or _all_identities()
+    router_address = endpoint_host(cfg.zenoh.router) if cfg is not None else ""
+    findings = check(Path(args.dir), identities, router_address)
+    for f in findings:
+        print(f"{'ok     ' if f.ok else 'PROBLEM'} {f.identity:<11} {f.text}")
+    bad = [f for f in findings if not f.ok]
+    print(f"{len(bad)} problem(s)" if bad else "all certificates are in order")
+    return 1 if bad else 0
+
+
+def register(subparsers: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -> None:
+    p = subparsers.add_parser("certs", help="make and check the rig's lab CA and certificates (mutual TLS)")
+    sub = p.add_subparsers(dest="certs_command", metavar="ACTION", required=True)
+    init_p = sub.add_parser("init", help="create a lab CA and one certificate per identity in DIR")
+    init_p.add_argument("dir", metavar="DIR")
+    init_p.add_argument("--identity", action="append", default=[], help="only this identity (repeatable)")
+    init_p.add_argument("--san", action="append", default=[], metavar="ADDR", help="another address to name")
+    init_p.add_argument(
+        "--days", type=int, default=LEAF_DAYS, help=f"validity of each certificate (default {LEAF_DAYS})"
+    )
+    rig_options(init_p)
+    init_p.set_defaults(func=cmd_init)
+    check_p = sub.add_parser("check", help="explain what is wrong with DIR's certificates")
+    check_p.add_argument("dir", metavar="DIR")
+    check_p.add_argument("--host", help="check only what this host of the profile needs")
+    check_p.add_argument("--identity", action="append", default=[], help="only this identity (repeatable)")
+    rig_options(check_p)
+    check_p.set_defaults(func=cmd_check)
