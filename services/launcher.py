@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from drivesim.common.config import ConfigError, RigConfig, locate_key
+from drivesim.common.config import ConfigError, RigConfig, endpoint_host, locate_key
 from drivesim.common.topics import check_name
 
 log = logging.getLogger("drivesim.launcher")
@@ -130,6 +130,32 @@ def parse_profile(text: str, source: str) -> Profile:
     return prof
 
 
+def check_hosts(profile: Profile, cfg: RigConfig) -> None:
+    """A profile spread over machines needs each host's address in the rig file's [hosts], and
+    the router endpoint on the router's host: one rig file serves every host."""
+    spread = [h for h in profile.hosts() if h != "local"]
+    if not spread:
+        return
+    missing = [h for h in spread if h not in cfg.hosts]
+    if missing:
+        raise ConfigError(
+            f"no address for host {', '.join(map(repr, missing))} of profile {profile.name}; "
+            f'add e.g. {missing[0]} = "192.168.50.2" under [hosts]',
+            "hosts",
+            cfg.source,
+            cfg.locate("hosts"),
+        )
+    router_address = cfg.hosts.get(profile.router_host)
+    if router_address and endpoint_host(cfg.zenoh.router) not in (router_address, "0.0.0.0", "::"):
+        raise ConfigError(
+            f"{cfg.zenoh.router} is not on host {profile.router_host} ({router_address}), where profile "
+            f"{profile.name} runs the router",
+            "zenoh.router",
+            cfg.source,
+            cfg.locate("zenoh.router"),
+        )
+
+
 def _die_with_parent() -> None:
     # Runs in the child between fork and exec: ask the kernel for SIGTERM when the launcher dies.
     try:
@@ -155,8 +181,8 @@ class Child:
 
 
 def wait_for_tcp(endpoint: str, timeout_s: float) -> bool:
-    """Wait until a tcp/HOST:PORT endpoint accepts connections."""
-    if not endpoint.startswith("tcp/"):
+    """Wait until a tcp/ or tls/ HOST:PORT endpoint accepts TCP connections."""
+    if not endpoint.startswith(("tcp/", "tls/")):
         time.sleep(0.5)
         return True
     host, _, port = endpoint[4:].rpartition(":")
@@ -194,6 +220,7 @@ class Launcher:
             if spec.host == host:
                 argv = [*py, "run", spec.target, "--instance", spec.instance, *common, *spec.args]
                 self.children.append(Child(spec, argv))
+        check_hosts(profile, cfg)
         if not self.children:
             raise ConfigError(
                 f"profile {profile.name} runs nothing on host {host!r}; its hosts: {', '.join(profile.hosts())}"
