@@ -1,0 +1,176 @@
+"""The ACL generated from the topic registry, the TLS config, and `drivesim certs` init/check."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from drivesim.common.bus import zenoh_config
+from drivesim.common.config import ZenohSection
+from drivesim.common.security import (
+    DECLARE_QUERYABLE,
+    DECLARE_SUBSCRIBER,
+    LIVELINESS_TOKEN,
+    OPERATOR,
+    PUT,
+    QUERY,
+    grants,
+    key_includes,
+    rig_identities,
+    zenoh_acl,
+)
+from drivesim.common.topics import TOPICS, Kind, Topic, topic
+from drivesim.services import certs
+from drivesim.services.registry import SERVICES
+
+RIG = "lab"
+G = grants(RIG, SERVICES)
+IDS = rig_identities(SERVICES)
+
+
+def k(rel: str) -> str:
+    return f"drivesim/{RIG}/{rel}"
+
+
+def test_identities_are_every_service_the_registry_names_router_and_operator() -> None:
+    assert set(SERVICES) <= set(IDS)
+    assert {"router", "operator", "viewer"} <= set(IDS)
+
+
+def test_only_cueing_may_put_platform_commands() -> None:
+    for identity in IDS:
+        allowed = G.permits(identity, "ingress", PUT, k("cueing/study/command"))
+        assert allowed is (identity == "cueing"), identity
+    assert not G.permits("stranger", "ingress", PUT, k("cueing/study/command"))
+
+
+@pytest.mark.parametrize(
+    "t", [t for t in TOPICS if t.kind is Kind.PUB and "*" not in t.publishers], ids=lambda t: t.name
+)
+def test_every_published_key_is_put_only_by_its_registered_publishers(t: Topic) -> None:
+    key = t.key_for(RIG, **{p: "main" for p in t.placeholders})
+    for identity in IDS:
+        assert G.permits(identity, "ingress", PUT, key) is (identity in t.publishers), (identity, key)
+
+
+def test_control_only_by_experiment_and_operator_status_by_everyone() -> None:
+    askers = set(topic("control").subscribers)
+    assert askers == {"experiment", "operator"}
+    for identity in IDS:
+        for service in ("platform", "physics"):
+            assert G.permits(identity, "ingress", QUERY, k(f"control/{service}/main")) is (identity in askers)
+            assert G.permits(identity, "ingress", QUERY, k(f"status/{service}/main"))
+
+
+def test_each_identity_serves_and_announces_only_under_its_own_name() -> None:
+    assert G.permits("platform", "ingress", DECLARE_QUERYABLE, k("control/platform/main"))
+    assert not G.permits("input", "ingress", DECLARE_QUERYABLE, k("control/platform/main"))
+    assert G.permits("input", "ingress", LIVELINESS_TOKEN, k("alive/input/main"))
+    assert not G.permits("input", "ingress", LIVELINESS_TOKEN, k("alive/cueing/study"))  # no fake failover
+    assert G.permits("physics", "ingress", PUT, k("params/physics/main"))
+    assert not G.permits("physics", "ingress", PUT, k("params/platform/main"))
+
+
+def test_everyone_authenticated_reads_everything_of_the_rig_and_nothing_else() -> None:
+    for identity in IDS:
+        assert G.permits(identity, "ingress", DECLARE_SUBSCRIBER, k("platform/state"))
+        assert G.permits(identity, "ingress", DECLARE_SUBSCRIBER, k("**"))
+    assert not G.permits(OPERATOR, "ingress", DECLARE_SUBSCRIBER, "drivesim/otherrig/platform/state")
+    assert not G.permits(OPERATOR, "ingress", PUT, "drivesim/otherrig/cueing/study/command")
+
+
+def test_zenoh_acl_is_deny_by_default_and_zenoh_accepts_it() -> None:
+    acl = zenoh_acl(G)
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    rule_ids = {r["id"] for r in acl["rules"]}
+    subject_ids = {s["id"] for s in acl["subjects"]}
+    for policy in acl["policies"]:
+        assert set(policy["rules"]) <= rule_ids and set(policy["subjects"]) <= subject_ids
+    command_rules = [r for r in acl["rules"] if r["key_exprs"] == [k("cueing/*/command")] and "put" in r["messages"]]
+    assert len(command_rules) == 1
+    policy = next(p for p in acl["policies"] if p["rules"] == [command_rules[0]["id"]])
+    subject = next(s for s in acl["subjects"] if s["id"] == policy["subjects"][0])
+    assert subject["cert_common_names"] == ["cueing"]
+    conf = zenoh.Config()
+    conf.insert_json5("access_control", json.dumps(acl))  # Zenoh's parser is strict: typos fail here
+
+
+def test_key_includes() -> None:
+    assert key_includes("a/*/c", "a/b/c") and not key_includes("a/*/c", "a/b/x/c")
+    assert key_includes("a/**", "a/b/c") and key_includes("a/**", "a") and not key_includes("a/**", "b/a")
+
+
+def test_secure_config_is_mutual_tls_and_peers_become_clients(tmp_path: Path) -> None:
+    z = ZenohSection(router="tls/10.9.0.1:7447", certs=str(tmp_path))
+    conf = zenoh_config(z, "peer", identity="platform")
+    assert json.loads(conf.get_json("mode")) == "client"
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True  # on the connecting side too (the gotcha)
+    assert tls["connect_certificate"] == f"{tmp_path}/platform.pem"
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    with pytest.raises(ValueError, match="access-control"):
+        zenoh_config(z, "router", identity="router")
+
+
+# ---------------------------------------------------------------- certs
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("certs")
+    certs.init(folder, IDS, [*certs.rig_addresses(None), "10.9.0.1"])
+    return folder
+
+
+def problems(folder: Path, identities: list[str], router_address: str = "") -> dict[str, str]:
+    return {f.identity: f.text for f in certs.check(folder, identities, router_address) if not f.ok}
+
+
+def test_init_makes_a_ca_and_a_valid_certificate_per_identity(made: Path) -> None:
+    assert problems(made, IDS, "10.9.0.1") == {}
+    assert (made / "platform.key").stat().st_mode & 0o077 == 0
+
+
+def test_check_names_a_missing_identity(made: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "c"
+    shutil.copytree(made, folder)
+    (folder / "platform.key").unlink()
+    assert "missing identity" in problems(folder, ["platform", "cueing"])["platform"]
+
+
+def test_check_finds_a_key_mismatch_and_a_wrong_ca(made: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "c"
+    shutil.copytree(made, folder)
+    shutil.copy(folder / "cueing.key", folder / "platform.key")
+    other = tmp_path / "other"
+    certs.init(other, ["input"], ["localhost"])
+    for ext in ("pem", "key"):
+        shutil.copy(other / f"input.{ext}", folder / f"input.{ext}")
+    found = problems(folder, ["platform", "input", "cueing"])
+    assert "key mismatch" in found["platform"]
+    assert "wrong CA" in found["input"]
+    assert "cueing" not in found
+
+
+def test_check_finds_an_expired_certificate_and_a_router_that_does_not_name_its_address(
+    made: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "c"
+    shutil.copytree(made, folder)
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    ca_key = serialization.load_pem_private_key((folder / "ca.key").read_bytes(), None)
+    assert isinstance(ca_key, ec.EllipticCurvePrivateKey)
+    ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
+    long_ago = datetime.datetime.now(datetime.UTC) - datetime.timedelta(days=30)
+    certs.issue(folder, "physics", ca_key, ca, ["localhost"], days=2, not_before=long_ago)
+    found = problems(folder, ["physics", "router"], router_address="10.9.0.77")
+    assert "expired on" in found["physics"]
+    assert "does not name 10.9.0.77" in found["router"]
