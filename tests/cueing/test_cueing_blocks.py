@@ -123,7 +123,7 @@ def test_registry_resolves_names_and_module_paths() -> None:
     assert load_algorithm("study") is StudyCueing
     assert load_algorithm("classical") is ClassicalWashout
     assert load_algorithm("drivesim.services.cueing.classical:ClassicalWashout") is ClassicalWashout
-    with pytest.raises(LookupError, match="known: study, classical"):
+    with pytest.raises(LookupError, match="known: classical, study"):
         load_algorithm("mpc")
     with pytest.raises(LookupError, match="not a CueingAlgorithm"):
         load_algorithm("drivesim.services.cueing.base:soft_limit")
