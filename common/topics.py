@@ -119,7 +119,11 @@ def rig_prefix(rig: str) -> str:
 
 
 _FRAME = Qos(Priority.INTERACTIVE_LOW, Congestion.BLOCK, express=True)
-_SETPOINT = Qos(Priority.REAL_TIME, Congestion.DROP, express=True)
+# Setpoints are recorded, and a recording must not lose them (DROP lost bursts under load in the
+# recording benchmark), so they block like every recorded key; nothing blocking may sit on
+# REAL_TIME, so they take the highest priority below it. Freshness is the platform's job: it
+# keeps only the newest frame of each instance and refuses stale ones.
+_SETPOINT = Qos(Priority.INTERACTIVE_HIGH, Congestion.BLOCK, express=True)
 _INPUT = Qos(Priority.INTERACTIVE_HIGH, Congestion.BLOCK, express=True)
 _RECORD = Qos(Priority.DATA, Congestion.BLOCK, express=False)
 _STATE = Qos(Priority.DATA_HIGH, Congestion.BLOCK, express=True)

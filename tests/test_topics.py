@@ -47,4 +47,6 @@ def test_qos_rules_from_the_zenoh_measurements() -> None:
         elif t.recorded and t.kind is Kind.PUB:
             # Recorded streams must not lose bursts.
             assert t.qos.congestion is Congestion.BLOCK, t.name
-    assert [t.name for t in TOPICS if t.qos.priority is Priority.REAL_TIME] == ["platform_command"]
+    # Nothing uses REAL_TIME: every frame-path key is recorded, so it blocks (see topics.py).
+    assert [t.name for t in TOPICS if t.qos.priority is Priority.REAL_TIME] == []
+    assert topic("platform_command").qos.priority is Priority.INTERACTIVE_HIGH
