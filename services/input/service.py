@@ -34,6 +34,7 @@ from drivesim.services.physics.service import track_for
 from drivesim.services.physics.vehicle import VehicleParams
 
 _GEAR = {"D": GearSelector.DRIVE, "N": GearSelector.NEUTRAL, "R": GearSelector.REVERSE}
+PHYSICS_LIVE_NS = 50_000_000  # frames this recent mean physics is running (≥ 20 Hz)
 
 
 class DeviceBackend(Protocol):
@@ -228,6 +229,11 @@ class InputService(Core):
         if self._next_tick_ns is not None and now_ns >= self._next_tick_ns:
             # Absolute grid; after a stall skip ahead rather than burst.
             self._next_tick_ns = max(self._next_tick_ns + self._period_ns, now_ns + self._period_ns // 2)
+        if fresh is None and self._physics_live(now_ns):
+            # Physics is running: one set of controls per frame is what it reads, so the own
+            # timer stays quiet (it is for when no frames arrive) and the recording is not doubled.
+            feedback = self._vibration(now_ns)
+            return [("feedback", feedback)] if feedback is not None else []
         dt = 0.0 if self._last_step_ns is None else (now_ns - self._last_step_ns) / 1e9
         self._last_step_ns = now_ns
         controls = self._scripted(fresh is not None, now_ns, dt) if self.driver else self._from_device(now_ns, dt)
@@ -242,6 +248,9 @@ class InputService(Core):
         if feedback is not None:
             out.append(("feedback", feedback))
         return out
+
+    def _physics_live(self, now_ns: int) -> bool:
+        return self._state_recv_ns is not None and now_ns - self._state_recv_ns < PHYSICS_LIVE_NS
 
     def _filtered(self, throttle: float, brake: float, dt: float) -> tuple[float, float]:
         return self.throttle_filter.step(throttle, dt), self.brake_filter.step(brake, dt)

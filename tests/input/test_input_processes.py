@@ -29,17 +29,22 @@ def test_scripted_driver_drives_physics_off_the_hold_in_the_left_lane(rig: Rig) 
 
         assert wait_until(moving, 30.0), seen[-1] if seen else "no vehicle_state at all"
         controls.drain()
-        # A measurement window: drive on for 12 s, collecting every controls message.
+        states.drain()
+        # A measurement window: drive on for 12 s, collecting every controls message and frame.
         received: list[Controls] = []
+        window: list[VehicleState] = []
         t0 = time.monotonic()
         while time.monotonic() - t0 < 12.0:
             controls.wait(0.1)
             received.extend(item.msg for item in controls.drain())
-        elapsed = time.monotonic() - t0
-        seen.extend(item.msg for item in states.drain())
+            window.extend(item.msg for item in states.drain())
+        seen.extend(window)
 
-    rate = len(received) / elapsed
-    assert rate >= 90.0, f"controls arrived at {rate:.1f} Hz"
+    # At least one set of controls for every frame physics published (its rate is 90 Hz less
+    # any frames a loaded machine made it skip).
+    answered = {c.frame for c in received}
+    assert len(window) > 12 * 60, f"physics published only {len(window)} frames in 12 s"
+    assert sum(s.frame in answered for s in window) >= 0.98 * len(window)
     assert all(c.source == "scripted" and c.fault == "" for c in received), next(c.fault for c in received if c.fault)
     assert all(s.lane == 0 and not s.crashed and s.on_road for s in seen)
     assert seen[-1].speed > 12.0 and seen[-1].distance > 100.0
