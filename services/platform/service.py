@@ -5,13 +5,26 @@ It follows one cueing instance at a time (``active``). Commands from every insta
 to the incoming one) reaches the safety core, which limits it and turns it into SMC3 bytes that
 are written at once. The core's own watchdog parks the seat when commands stop.
 
+Every frame of the followed instance is written, in frame order: the last few commands of each
+instance are kept, and the oldest frame the seat has not had yet is handed to the core as soon
+as the core may write again (writes are at least one envelope frame period apart, so a command
+that came too soon after the previous write waits a few milliseconds for its slot instead of
+being overwritten by the next one). A frame older than the gate's ``command_max_age_s`` when
+its slot comes is skipped (counter ``frames_stale``): the gate would refuse it.
+``command_frame`` in the state is the frame whose command the targets written in that step
+came from (-1 when no targets were written, or they were not from a command).
+
 Switching (hot-swap): ``use`` {instance} crossfades over ``crossfade_s`` from the current
 instance's pose to the new one's, under the envelope's limits, and raises the control term.
-Failover: if the active instance's liveliness token vanishes, or it misses
-``failover_missed_frames`` physics frames, the platform switches to ``standby`` when that
-instance is live, else lets the watchdog park. An instance that comes back never takes control
-by itself: only ``use`` or a failover changes who is followed (the platform is the one
-authority; its term is in every state message).
+The blend pairs the two instances' commands for the same frame. If the outgoing instance is
+dead, or a crossfade is still running, the fade starts from the pose last commanded (frozen)
+instead, so no switch steps. Failover: if the active instance's liveliness token vanishes, or
+it misses ``failover_missed_frames`` physics frames (that the standby, if it is live, has
+answered: late delivery of both is no reason to switch), the platform switches to ``standby``
+when that instance is live (fading from the pose last commanded; the standby's frames the
+seat has not had yet go out at once), else lets the watchdog park. An instance that comes back never
+takes control by itself: only ``use`` or a failover changes who is followed (the platform is
+the one authority; its term is in every state message).
 
 Control operations: ``arm``, ``disarm``, ``estop``, ``reset``, ``use`` {instance}, ``tune``.
 SIGUSR1 is a local e-stop on the box (no network needed).
@@ -27,6 +40,7 @@ import logging
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,6 +59,7 @@ log = logging.getLogger("drivesim.platform")
 
 DEFAULT_PORT = "/tmp/drivesim-smc3"  # where the embedded default's emulator links its pty
 STOP_PARK_BUDGET_NS = 900_000_000
+HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
 _MODE = {m.value: PlatformMode(m.value) for m in Mode}
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
 
@@ -110,6 +125,14 @@ class _Source:
     frame: int = -1
     recv_ns: int = 0
     alive: bool = True
+    history: deque[tuple[int, Pose, int]] = field(default_factory=lambda: deque(maxlen=HISTORY_FRAMES))
+
+    def pose_at(self, frame: int) -> Pose | None:
+        """Its command for ``frame`` if still kept, else its newest one."""
+        for f, pose, _ in reversed(self.history):
+            if f == frame:
+                return pose
+        return self.pose
 
 
 class PlatformService(Core):
@@ -130,9 +153,15 @@ class PlatformService(Core):
         self.sources: dict[str, _Source] = {}
         self.active = p.active
         self.term = 0
-        self._fade_from: str | None = None
+        self._fade_from: str | None = None  # live crossfade from this instance's commands
+        self._fade_pose: Pose | None = None  # or from this frozen pose (dead outgoing, re-switch)
         self._fade_start_ns = 0
         self._last_command_frame = -1
+        self._frame_ns = round(self.config.limits.frame_period_s * 1e9)
+        self._max_age_ns = round(self.config.limits.command_max_age_s * 1e9)
+        self._next_write_ns = 0  # the core writes targets at most once per frame period
+        self._stale_counted = -1
+        self._lag_reported: str | None = None  # the instance whose lag was reported (once)
         self._now_ns = 0
         self._latest_physics_frame = -1
         self._link_was_ok = False
@@ -191,6 +220,8 @@ class PlatformService(Core):
 
     def next_wakeup_ns(self, now_ns: int) -> int | None:
         pending = self.core.next_write_ns() if self.core is not None else None
+        if self._unwritten() and self._next_write_ns > now_ns:  # a frame waits for its slot
+            pending = self._next_write_ns if pending is None else min(pending, self._next_write_ns)
         return self._next_tick if pending is None else min(self._next_tick, pending)
 
     # -- the step ----------------------------------------------------------------------------
@@ -209,16 +240,13 @@ class PlatformService(Core):
                 continue
             src.pose = Pose(msg.pose.pitch, msg.pose.roll, msg.pose.yaw)
             src.frame, src.recv_ns, src.alive = msg.frame, item.recv_ns, True
+            src.history.append((msg.frame, src.pose, item.recv_ns))
             self._latest_physics_frame = max(self._latest_physics_frame, msg.frame)
         self._check_failover(now_ns)
-        # A frame the seat has not had yet from the instance we follow (also right after a
-        # switch: the standby's buffered frame goes out at once, so no frame is skipped).
-        active = self.sources.get(self.active)
-        command = None
-        if active is not None and active.frame > self._last_command_frame:
-            command = self._blended_command(now_ns)
-            if command is not None:
-                self._last_command_frame = command.seq
+        # The oldest frame the seat has not had yet from the instance we follow, once the core
+        # may write (also right after a switch or a failover: the new instance's frames the seat
+        # has not had go out at once, so no frame is skipped).
+        command = self._next_command(now_ns)
         out = self._tick(now_ns, command)
         if now_ns >= self._next_tick:
             self._next_tick = now_ns + self._tick_ns
@@ -232,9 +260,34 @@ class PlatformService(Core):
         if not alive and instance == self.active:
             self._failover(now_ns, f"cueing/{instance} vanished")
 
+    def _unwritten(self) -> bool:
+        src = self.sources.get(self.active)
+        return src is not None and src.frame > self._last_command_frame
+
+    def _next_command(self, now_ns: int) -> PoseCommand | None:
+        core = self.core
+        assert core is not None
+        src = self.sources.get(self.active)
+        if src is None or src.frame <= self._last_command_frame:
+            return None
+        if core.mode in _FOLLOWING and now_ns < self._next_write_ns:
+            return None  # too soon after the last write: it waits for its slot (next_wakeup_ns)
+        for frame, pose, recv_ns in src.history:
+            if frame <= self._last_command_frame:
+                continue
+            if now_ns - recv_ns > self._max_age_ns:
+                if frame > self._stale_counted:
+                    self._stale_counted = frame
+                    self.counters.add("frames_stale")
+                continue
+            self._last_command_frame = frame
+            return self._blended_command(frame, pose, recv_ns, now_ns)
+        return None
+
     def _tick(self, now_ns: int, command: PoseCommand | None) -> list[tuple[str, Message]]:
         core = self.core
         assert core is not None
+        sent_before, accepted_before = core.frames_sent, core.gate.accepted
         if self._estop_requested.is_set():
             self._estop_requested.clear()
             core.estop(now_ns)
@@ -244,6 +297,12 @@ class PlatformService(Core):
         if data:
             core.feed_serial(now_ns, data)
         result = core.step(now_ns, command)
+        wrote_target = core.frames_sent != sent_before
+        if wrote_target:
+            self._next_write_ns = now_ns + self._frame_ns
+        # The targets come from this command if the gate took it and the core wrote this step.
+        from_command = command is not None and wrote_target and core.gate.accepted != accepted_before
+        command_frame = command.seq if command is not None and from_command else -1
         write_ns = 0
         if result.serial is not None and self.link.is_open:
             if self.link.write(result.serial):
@@ -253,7 +312,7 @@ class PlatformService(Core):
                 self._lost_link(now_ns)
         out = self._drain_transitions(result)
         if command is not None or write_ns or now_ns >= self._next_state_ns:
-            out.append(("state", self._state_msg(result.state, command, write_ns)))
+            out.append(("state", self._state_msg(result.state, command, write_ns, command_frame)))
             self._next_state_ns = now_ns + self._state_period_ns
         return out
 
@@ -282,31 +341,34 @@ class PlatformService(Core):
 
     # -- selection, crossfade, failover --------------------------------------------------------
 
-    def _blended_command(self, now_ns: int) -> PoseCommand | None:
-        src = self.sources.get(self.active)
-        if src is None or src.pose is None:
-            return None
-        pose = src.pose
-        old = self.sources.get(self._fade_from) if self._fade_from else None
+    def _blended_command(self, frame: int, pose: Pose, recv_ns: int, now_ns: int) -> PoseCommand:
         w = self._fade_weight(now_ns)
-        if old is not None and old.pose is not None and w < 1.0:
-            pose = Pose(*(a + w * (b - a) for a, b in zip(old.pose, src.pose, strict=True)))
-        elif w >= 1.0:
-            self._fade_from = None
+        start = self._fade_pose
+        if self._fade_from is not None:
+            old = self.sources.get(self._fade_from)
+            start = old.pose_at(frame) if old is not None else None
+        if w >= 1.0:
+            self._fade_from = self._fade_pose = None
+        elif start is not None:
+            pose = Pose(*(a + w * (b - a) for a, b in zip(start, pose, strict=True)))
         self._last_pose = pose
         # The gate checks age against our own receive time (never another host's clock).
-        return PoseCommand(src.frame, src.recv_ns, pose[0], pose[1], pose[2])
+        return PoseCommand(frame, recv_ns, pose[0], pose[1], pose[2])
 
     def _fade_weight(self, now_ns: int) -> float:
-        if self._fade_from is None or self.p.crossfade_s <= 0.0:
+        if (self._fade_from is None and self._fade_pose is None) or self.p.crossfade_s <= 0.0:
             return 1.0
         return min(1.0, (now_ns - self._fade_start_ns) / (self.p.crossfade_s * 1e9))
 
-    def switch_to(self, instance: str, now_ns: int, reason: str) -> None:
-        if instance == self.active and self._fade_from is None:
+    def switch_to(self, instance: str, now_ns: int, reason: str, *, failover: bool = False) -> None:
+        fading = self._fade_weight(now_ns) < 1.0
+        if instance == self.active and not fading:
             return
         outgoing = self.sources.get(self.active)
-        self._fade_from = self.active if outgoing is not None and outgoing.alive and outgoing.pose else None
+        if not failover and not fading and outgoing is not None and outgoing.alive and outgoing.pose is not None:
+            self._fade_from, self._fade_pose = self.active, None  # blend the two live streams
+        else:
+            self._fade_from, self._fade_pose = None, self._last_pose  # from where the seat is heading
         self._fade_start_ns = now_ns
         self.active = instance
         self.term += 1
@@ -328,19 +390,28 @@ class PlatformService(Core):
         src = self.sources.get(self.active)
         if src is None or src.frame < 0:
             return
-        if self._latest_physics_frame - src.frame >= self.p.failover_missed_frames:
-            self._failover(now_ns, f"cueing/{self.active} missed {self._latest_physics_frame - src.frame} frames")
+        missed = self._latest_physics_frame - src.frame
+        if missed < self.p.failover_missed_frames:
+            if self._lag_reported == self.active:
+                self._lag_reported = None  # caught up: a new lag will be reported again
+            return
+        if self._lag_reported == self.active:
+            return
+        cand = self.sources.get(self.p.standby)
+        live_standby = cand is not None and cand.alive and self.p.standby != self.active
+        if live_standby and cand is not None and cand.frame - src.frame < self.p.failover_missed_frames:
+            # Only leave for a standby that answers the frames this one misses. Behind the newest
+            # vehicle state by itself is no proof: the commands take one hop more than the state,
+            # and on a busy host they arrive late together, the standby's as well.
+            return
+        self._failover(now_ns, f"cueing/{self.active} missed {missed} frames")
 
     def _failover(self, now_ns: int, why: str) -> None:
         standby = self.p.standby
         cand = self.sources.get(standby) if standby else None
         self.counters.add("failovers")
         if standby and standby != self.active and cand is not None and cand.alive and cand.pose is not None:
-            # Fade from where the seat is heading, not from the dead instance.
-            dead = self.sources.get(self.active)
-            if dead is not None and self._last_pose is not None:
-                dead.pose = self._last_pose
-            self.switch_to(standby, now_ns, f"failover: {why}")
+            self.switch_to(standby, now_ns, f"failover: {why}", failover=True)
         else:
             self.last_error = f"{why}; no live standby, the watchdog parks"
             self._out.append(
@@ -349,9 +420,9 @@ class PlatformService(Core):
                     PlatformEvent(from_mode=self._mode(), to_mode=self._mode(), reason="cueing_lost", detail=why),
                 )
             )
-            # Forget its last frame so the check does not fire every step; the watchdog parks.
-            if self.active in self.sources:
-                self.sources[self.active].frame = self._latest_physics_frame
+            # Report this lag once, not at every step, until the instance catches up; the
+            # watchdog parks. Should the instance speak again, it is still the one followed.
+            self._lag_reported = self.active
 
     def _mode(self) -> PlatformMode:
         return _MODE[self.core.mode.value] if self.core else PlatformMode.SILENT
@@ -378,7 +449,9 @@ class PlatformService(Core):
             log.info("mode %s -> %s (%s) %s", t.old.value, t.new.value, t.reason.value, t.detail)
         return out
 
-    def _state_msg(self, s: PlatformState, command: PoseCommand | None, write_ns: int) -> PlatformStateMsg:
+    def _state_msg(
+        self, s: PlatformState, command: PoseCommand | None, write_ns: int, command_frame: int
+    ) -> PlatformStateMsg:
         feedback = tuple(round(v) if v is not None else -1 for v in s.motor_feedback)
         return PlatformStateMsg(
             frame=command.seq if command is not None else self._latest_physics_frame,
@@ -393,8 +466,7 @@ class PlatformService(Core):
             active_term=self.term,
             crossfade=self._fade_weight(s.time_ns),
             write_stamp_ns=write_ns,
-            # The bytes carry the newest accepted command (it may have waited for its slot).
-            command_frame=self._last_command_frame if write_ns and s.mode in _FOLLOWING else -1,
+            command_frame=command_frame if write_ns and s.mode in _FOLLOWING else -1,
             link_ok=s.link_ok,
             rejected={r.value: n for r, n in s.rejected.items() if n},
         )
