@@ -1,0 +1,62 @@
+"""`drivesim view`: run the viewer (operator view and driver view) in this process.
+
+    drivesim view                         operator view on http://127.0.0.1:8080/, driver view on :8081/driver
+    drivesim view --listen 0.0.0.0        serve the pages on the local network
+    drivesim view --open                  also open the operator view in the default browser
+
+For a monitor in front of the seat, open the driver view full-screen, e.g.
+``chromium --kiosk http://127.0.0.1:8081/driver`` (or press F in the page).
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import webbrowser
+from collections.abc import Callable
+from typing import Any
+
+
+def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -> None:
+    p = sub.add_parser(
+        "view",
+        help="serve the operator's live view and the driver's view as web pages",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--listen", help="address to serve on (default from the rig file, else 127.0.0.1)")
+    p.add_argument("--port", type=int, help="operator view port (default 8080)")
+    p.add_argument("--driver-port", type=int, help="driver view port (default 8081)")
+    p.add_argument("--instance", default="main", help="viewer instance name (default main)")
+    p.add_argument("--open", action="store_true", help="open the operator view in the default browser")
+    p.add_argument("--mode", choices=["peer", "client"], help="how to join the rig (default from the rig file)")
+    rig_options(p)
+    p.set_defaults(func=cmd_view)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from drivesim.common.bus import Bus
+    from drivesim.common.clock import SystemClock
+    from drivesim.common.runtime import ServiceShell, build_core, install_stop_signals
+    from drivesim.services.cli import load_config
+    from drivesim.services.viewer.service import ViewerService
+
+    cfg = load_config(args)
+    overrides: dict[str, Any] = {}
+    for key, value in (("listen", args.listen), ("port", args.port), ("driver_port", args.driver_port)):
+        if value is not None:
+            overrides[key] = value
+    core = build_core(ViewerService, cfg, args.instance, overrides)
+    assert isinstance(core, ViewerService)
+    with Bus.open(cfg, args.mode or cfg.zenoh.mode) as bus:
+        shell = ServiceShell(core, bus, SystemClock())
+        install_stop_signals(shell.request_stop)
+
+        def ready() -> None:
+            urls = core.control("urls", {}, 0)
+            print(f"operator view: {urls['operator_url']}", flush=True)
+            print(f"driver view:   {urls['driver_url']}", flush=True)
+            if args.open:
+                threading.Thread(target=webbrowser.open, args=(urls["operator_url"],), daemon=True).start()
+
+        return shell.run(ready)

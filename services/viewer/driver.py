@@ -1,0 +1,239 @@
+"""The driver view's server: a page that draws the road from the driver's seat, one picture per
+display refresh from the newest vehicle state, and says which frame it drew.
+
+- ``GET /driver``: the page (WebGL, no library, nothing fetched from elsewhere);
+- ``GET /driver/scene.bin``: the track mesh (positions float32, colours uint8, indices uint32);
+- ``/driver/ws``: the server pushes every vehicle state it has (newest first: a slow page skips
+  frames, it never queues them); the page answers ``{"drawn": frame, "t": wall ms}`` after each
+  picture that shows a new frame.
+
+It runs its own asyncio loop in a thread. :meth:`offer` is the only thing called from a Zenoh
+callback thread: it hands the message to the loop (``call_soon_threadsafe``) and returns.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import http
+import json
+import logging
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any
+
+import numpy as np
+from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from drivesim.common.messages import VehicleState
+
+log = logging.getLogger("drivesim.viewer.driver")
+
+
+@dataclass(frozen=True)
+class DrawnReport:
+    frame: int
+    drawn_ns: int  # the page's wall clock when it drew
+    received_ns: int  # the server's wall clock when the report arrived
+    client: int
+
+
+def scene_blob(positions: np.ndarray, colours: np.ndarray, faces: np.ndarray, meta: dict[str, Any]) -> bytes:
+    """Header (u32 JSON length, JSON, padding to 4) then positions, colours (padded), indices."""
+    head = json.dumps({**meta, "vertices": len(positions), "indices": int(faces.size)}).encode()
+    head += b" " * (-(len(head) + 4) % 4)
+    col = colours.astype(np.uint8).tobytes()
+    col += b"\0" * (-len(col) % 4)
+    return b"".join(
+        [struct.pack("<I", len(head)), head, positions.astype("<f4").tobytes(), col, faces.astype("<u4").tobytes()]
+    )
+
+
+def state_json(s: VehicleState) -> str:
+    return json.dumps(
+        {
+            "f": s.frame, "x": round(s.x, 4), "y": round(s.y, 4), "z": round(s.z, 4), "h": round(s.heading, 6),
+            "p": round(s.road_pitch, 6), "r": round(s.road_roll, 6), "v": round(s.speed, 3), "lap": s.lap,
+            "lt": round(s.lap_time, 2), "st": s.steer_angle,
+        }
+    )  # fmt: skip
+
+
+class _Client:
+    def __init__(self, cid: int, ws: ServerConnection) -> None:
+        self.cid = cid
+        self.ws = ws
+        self.event = asyncio.Event()
+        self.sent = 0
+        self.skipped = 0
+        self.pending = False
+
+
+class DriverServer:
+    def __init__(self, host: str, port: int, scene: bytes, config: dict[str, Any]) -> None:
+        self.host = host
+        self.requested_port = port
+        self.port = 0
+        self._scene = scene
+        self._page = self._load_page(config)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._server: Server | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._clients: dict[int, _Client] = {}
+        self._next_id = 0
+        self._latest = ""
+        self._latest_frame = -1
+        self.reports: collections.deque[DrawnReport] = collections.deque(maxlen=20_000)
+        self.offered = 0
+        self.bad_reports = 0
+
+    @staticmethod
+    def _load_page(config: dict[str, Any]) -> bytes:
+        html = resources.files("drivesim.services.viewer").joinpath("static/driver.html").read_text()
+        return html.replace("/*CONFIG*/{}", json.dumps(config)).encode()
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        self._thread = threading.Thread(target=self._run, name="viewer-driver", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            raise RuntimeError("the driver view server did not start")
+        if self._error is not None:
+            raise RuntimeError(f"the driver view cannot listen on {self.host}:{self.requested_port}: {self._error}")
+
+    def _run(self) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._serve())
+        except BaseException as exc:  # the error reaches start() through _error
+            self._error = exc
+            self._ready.set()
+        finally:
+            loop.close()
+
+    async def _serve(self) -> None:
+        self._stopped = asyncio.Event()
+        async with serve(
+            self._handler, self.host, self.requested_port, process_request=self._http, compression=None,
+            max_size=1 << 16,
+        ) as server:  # fmt: skip
+            self._server = server
+            self.port = int(next(iter(server.sockets)).getsockname()[1])
+            self._ready.set()
+            await self._stopped.wait()
+
+    def stop(self) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._stopped.set)
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/driver"
+
+    @property
+    def clients(self) -> int:
+        return len(self._clients)
+
+    def client_stats(self) -> list[dict[str, int]]:
+        return [{"id": c.cid, "sent": c.sent, "skipped": c.skipped} for c in list(self._clients.values())]
+
+    # ------------------------------------------------------------ from the Zenoh thread
+
+    def offer(self, msg: VehicleState) -> None:
+        """Hand a new vehicle state to the loop; never blocks (called on a Zenoh callback thread)."""
+        loop = self._loop
+        if not self._clients or loop is None:
+            return
+        self.offered += 1
+        with contextlib.suppress(RuntimeError):  # the loop is closing
+            loop.call_soon_threadsafe(self._publish, msg)
+
+    # ------------------------------------------------------------ on the loop
+
+    def _publish(self, msg: VehicleState) -> None:
+        if msg.frame <= self._latest_frame and msg.frame > self._latest_frame - 1000:
+            return  # out of order; a big jump back is a physics restart and is taken
+        self._latest_frame = msg.frame
+        self._latest = state_json(msg)
+        for c in self._clients.values():
+            if c.pending:
+                c.skipped += 1  # the page had not taken the previous one yet: it gets the newest
+            c.pending = True
+            c.event.set()
+
+    def _http(self, connection: ServerConnection, request: Request) -> Response | None:
+        path = request.path.partition("?")[0].rstrip("/")
+        if request.headers.get("Upgrade", "").lower() == "websocket":
+            return None if path == "/driver/ws" else connection.respond(http.HTTPStatus.NOT_FOUND, "no such socket\n")
+        if path in ("", "/driver"):
+            if path == "":
+                return Response(302, "Found", Headers({"Location": "/driver", "Content-Length": "0"}), b"")
+            return self._ok(self._page, "text/html; charset=utf-8")
+        if path == "/driver/scene.bin":
+            return self._ok(self._scene, "application/octet-stream")
+        return connection.respond(http.HTTPStatus.NOT_FOUND, "not found\n")
+
+    @staticmethod
+    def _ok(body: bytes, mime: str) -> Response:
+        headers = Headers({"Content-Type": mime, "Content-Length": str(len(body)), "Cache-Control": "no-store"})
+        return Response(200, "OK", headers, body)
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        cid = self._next_id
+        self._next_id += 1
+        client = _Client(cid, ws)
+        self._clients[cid] = client
+        log.info("driver view %d connected from %s", cid, ws.remote_address)
+        sender = asyncio.create_task(self._send_loop(client))
+        try:
+            async for raw in ws:
+                self._on_report(cid, raw)
+        except ConnectionClosed:
+            pass
+        finally:
+            sender.cancel()
+            self._clients.pop(cid, None)
+            log.info("driver view %d closed", cid)
+
+    async def _send_loop(self, c: _Client) -> None:
+        with contextlib.suppress(ConnectionClosed, asyncio.CancelledError):
+            while True:
+                await c.event.wait()
+                c.event.clear()
+                c.pending = False
+                await c.ws.send(self._latest)  # waits while the page is slow; newer states replace it
+                c.sent += 1
+
+    def _on_report(self, cid: int, raw: str | bytes) -> None:
+        try:
+            data = json.loads(raw)
+            frame = int(data["drawn"])
+            drawn_ns = int(float(data["t"]) * 1e6)
+        except (ValueError, KeyError, TypeError):
+            self.bad_reports += 1
+            return
+        self.reports.append(DrawnReport(frame, drawn_ns, time.time_ns(), cid))
+
+    def take_reports(self) -> list[DrawnReport]:
+        out = []
+        while self.reports:
+            try:
+                out.append(self.reports.popleft())
+            except IndexError:
+                break
+        return out

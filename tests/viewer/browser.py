@@ -1,0 +1,52 @@
+"""Headless Chromium for the viewer tests and the benchmark (Debian's chromium and chromium-driver)."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+)
+
+
+def available() -> str:
+    """'' when headless Chromium can be driven here, else why not."""
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return "selenium is not installed (pip install -e '.[dev]')"
+    if not CHROMEDRIVER.exists() or shutil.which("chromium") is None:
+        return "Debian packages chromium and chromium-driver are not installed"
+    return ""
+
+
+@contextmanager
+def chromium(width: int = 1280, height: int = 800) -> Iterator[object]:
+    """A fresh headless Chromium (own profile folder, removed afterwards) under Selenium."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    profile = tempfile.mkdtemp(prefix="drivesim-chromium-")
+    options = webdriver.ChromeOptions()
+    for flag in FLAGS:
+        options.add_argument(flag)
+    options.add_argument(f"--user-data-dir={profile}")
+    options.add_argument(f"--window-size={width},{height}")
+    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
+    driver.set_page_load_timeout(30)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+        shutil.rmtree(profile, ignore_errors=True)
