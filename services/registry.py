@@ -17,6 +17,7 @@ SERVICES: dict[str, str] = {
     "cueing": "drivesim.services.cueing.service:CueingService",
     "recorder": "drivesim.services.recorder.service:RecorderService",
     "experiment": "drivesim.services.experiment.service:ExperimentService",
+    "viewer": "drivesim.services.viewer.service:ViewerService",
 }
 
 
