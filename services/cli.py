@@ -38,6 +38,7 @@ EXTENSIONS: list[str] = [
     "drivesim.services.cueing.analyze_cli",
     "drivesim.services.demo",
     "drivesim.services.certs",
+    "drivesim.services.viewer.cli",
 ]
 
 
