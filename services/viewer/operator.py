@@ -24,9 +24,9 @@ from drivesim.services.viewer.scene import TrackScene, quat_wxyz, rotate
 log = logging.getLogger("drivesim.viewer.operator")
 
 GRAVITY = 9.81
-SEAT_SCALE = 1.6  # the seat bodies are drawn larger than life beside the car
-SEAT_OFFSET = (0.0, -6.0, 3.0)  # where the seat pair floats, in the car's heading frame, m
-CHASE = (-20.0, 0.0, 8.0)  # follow camera, in the car's heading frame, m
+SEAT_SCALE = 2.0  # the seat bodies are drawn larger than life beside the car
+SEAT_OFFSET = (4.0, -6.5, 3.0)  # where the seat pair floats, in the car's heading frame, m
+CHASE = (-15.0, -1.0, 6.5)  # follow camera, in the car's heading frame, m
 TEXT_PERIOD_NS = 200_000_000  # text panels at 5 Hz
 PLOT_PERIOD_NS = 100_000_000  # plots at 10 Hz
 MODE_COLOURS = {
@@ -144,6 +144,12 @@ class OperatorView:
         # No shadows over a 5 km scene, and no HDRI environment (it would be fetched from the internet).
         server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         server.scene.configure_environment_map(hdri=None)
+        server.scene.add_light_ambient("/lights/ambient", intensity=1.6)
+        server.scene.add_light_directional(
+            "/lights/sun", intensity=1.4, wxyz=quat_wxyz(0.6, -1.0, 0.3), cast_shadow=False
+        )
+        sky = np.linspace((158, 199, 240), (228, 238, 248), 64).astype(np.uint8)[:, None, :].repeat(2, axis=1)
+        server.scene.set_background_image(sky, format="png")
         x0, y0, z0, h0 = sc.start
         server.initial_camera.position = (x0 - 30 * math.cos(h0), y0 - 30 * math.sin(h0), z0 + 14)
         server.initial_camera.look_at = (x0, y0, z0)
@@ -307,7 +313,7 @@ class OperatorView:
         assert self.server is not None
         h = quat_wxyz(v.heading, 0.0, 0.0)
         off = rotate(h, CHASE)
-        ahead = rotate(h, (8.0, -2.0, 0.0))
+        ahead = rotate(h, (6.0, -3.0, 0.0))
         for client in list(self.server.get_clients().values()):
             with client.atomic():
                 client.camera.position = (v.x + off[0], v.y + off[1], v.z + off[2])
