@@ -286,7 +286,7 @@ class ViewerService(Core):
         cueing = set(self._cueing)
         if self._platform is not None and self._platform.active_source:
             cueing.add(self._platform.active_source)
-        if self.operator is not None:
+        if self.operator is not None and self.operator.clients > 0:  # no page open: no scene work at all
             self.operator.post(
                 Snapshot(
                     now_ns=now_ns, vehicle=vehicle, platform=self._platform, experiment=experiment,
