@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import os
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -122,8 +124,9 @@ class SerialLink:
         """Write whole frames in one call. False (and :attr:`fault` set) if it did not all go out."""
         if not self.is_open:
             return False
+        fd = getattr(self._port, "fd", None)
         try:
-            written = self._port.write(data)
+            written = self._write_fd(fd, data) if isinstance(fd, int) else self._port.write(data)
         except (serial.SerialException, OSError) as exc:
             self._set_fault(_classify(exc, reading=False), exc)
             self._close_port()
@@ -134,6 +137,29 @@ class SerialLink:
             return False
         self.bytes_written += len(data)
         return True
+
+    def _write_fd(self, fd: int, data: bytes) -> int:
+        """Write on the (non-blocking) descriptor, waiting only while bytes are still to go.
+
+        pyserial's own write checks its timeout after every write, even a complete one, so a
+        process descheduled for longer than the timeout got a "Write timeout" for bytes that
+        had gone out — a false serial fault on a loaded machine. Here the timeout bounds only
+        the wait for a device that does not drain.
+        """
+        view = memoryview(data)
+        deadline = self._clock() + self.write_timeout_s
+        while view:
+            try:
+                n = os.write(fd, view)
+            except BlockingIOError:
+                n = 0
+            view = view[n:]
+            if not view:
+                break
+            left = deadline - self._clock()
+            if left <= 0 or not select.select([], [fd], [], left)[1]:
+                break
+        return len(data) - len(view)
 
     def read(self, max_bytes: int = 4096) -> bytes:
         """Whatever arrived (waits at most ``timeout_s``). b"" on nothing or on a fault."""
