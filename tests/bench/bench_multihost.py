@@ -154,20 +154,23 @@ def arm(bus: Bus, timeout_s: float = 30.0) -> None:
     """Arm and wait until active; arm again if arming timed out (a stream not steady for 1 s)."""
     from drivesim.common.runtime import wait_until
 
-    state = bus.subscriber("platform_state", "latest")
+    def mode() -> str:
+        # Asked, not watched: a query is answered even where state samples may be dropped.
+        res = bus.query("control", ControlRequest(op="state", origin="bench"), service="platform", instance="main")
+        return str(res.replies[0][1].result.get("mode", "")) if res.replies and res.replies[0][1].ok else ""
+
     deadline = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < deadline:
-            res = bus.query("control", ControlRequest(op="arm", origin="bench"), service="platform", instance="main")
-            if res.replies and res.replies[0][1].ok:
-                if wait_until(lambda: (s := state.latest()) is not None and s.msg.mode is PlatformMode.ACTIVE, 6.0):
-                    return
-            else:
-                time.sleep(0.1)  # refused (no feedback yet, still parking): ask again shortly
-        res = bus.query("status", service="platform", instance="main")
-        raise RuntimeError(f"the platform did not become active: {res.replies[0][1] if res.replies else 'no status'}")
-    finally:
-        state.close()
+    while time.monotonic() < deadline:
+        if mode() == PlatformMode.ACTIVE.value:
+            return
+        res = bus.query("control", ControlRequest(op="arm", origin="bench"), service="platform", instance="main")
+        if res.replies and res.replies[0][1].ok:
+            if wait_until(lambda: mode() == PlatformMode.ACTIVE.value, 6.0, interval_s=0.1):
+                return
+        else:
+            time.sleep(0.1)  # refused (no feedback yet, still parking): ask again shortly
+    res = bus.query("status", service="platform", instance="main")
+    raise RuntimeError(f"the platform did not become active: {res.replies[0][1] if res.replies else 'no status'}")
 
 
 def run(duration_s: float, delay_ms: float, jitter_ms: float, loss: float) -> RoundTrips:

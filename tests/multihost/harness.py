@@ -181,6 +181,7 @@ lease_ms = {self.lease_ms}
 
 [services.platform]
 serial_port = "{self.serial}"
+watchdog_ms = 150
 
 [services.emulator]
 link = "{self.serial}"

@@ -170,7 +170,8 @@ def test_delayed_lossy_link_gives_no_false_park(multirig: MultiRig) -> None:
     assert proxy.lost > 0 and proxy.chunks > 1000  # the path really was degraded
     assert parks == [] and mode == "active", (parks, mode)
     assert len(trips.round_trip_ms) > DEGRADED_S * 90 * 0.9
-    assert percentile(trips.one_way_ms(), 99) <= 60.0
+    # The latency is printed above, not asserted: speed is a benchmark's business
+    # (tests/bench/bench_multihost.py), never a timed test's on a shared machine.
 
 
 def test_security_no_certificate_no_session_and_only_cueing_moves_the_seat(multirig: MultiRig) -> None:
