@@ -335,7 +335,7 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
 
     hosts = data.get("hosts", {})
     if not isinstance(hosts, dict):
-        raise fail("expected a table of host = address, e.g. box = \"192.168.50.2\"", "hosts")
+        raise fail('expected a table of host = address, e.g. box = "192.168.50.2"', "hosts")
     for name, address in hosts.items():
         path = f"hosts.{name}"
         try:

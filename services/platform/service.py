@@ -59,6 +59,7 @@ log = logging.getLogger("drivesim.platform")
 
 DEFAULT_PORT = "/tmp/drivesim-smc3"  # where the embedded default's emulator links its pty
 STOP_PARK_BUDGET_NS = 900_000_000
+MAX_BACKLOG = 4  # unwritten frames of the followed instance before the newest jumps the queue
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
 _MODE = {m.value: PlatformMode(m.value) for m in Mode}
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
@@ -160,6 +161,7 @@ class PlatformService(Core):
         self._frame_ns = round(self.config.limits.frame_period_s * 1e9)
         self._max_age_ns = round(self.config.limits.command_max_age_s * 1e9)
         self._next_write_ns = 0  # the core writes targets at most once per frame period
+        self._arrival_to_write_ns: deque[int] = deque(maxlen=16384)
         self._stale_counted = -1
         self._lag_reported: str | None = None  # the instance whose lag was reported (once)
         self._now_ns = 0
@@ -247,6 +249,10 @@ class PlatformService(Core):
         # may write (also right after a switch or a failover: the new instance's frames the seat
         # has not had go out at once, so no frame is skipped).
         command = self._next_command(now_ns)
+        if command is None and now_ns < self._next_tick and self.core.mode in _FOLLOWING:
+            # A command that must wait for its write slot (or a faster stream than the seat is
+            # written at): kept, and nothing else to do until the slot or the next own tick.
+            return []
         out = self._tick(now_ns, command)
         if now_ns >= self._next_tick:
             self._next_tick = now_ns + self._tick_ns
@@ -272,6 +278,7 @@ class PlatformService(Core):
             return None
         if core.mode in _FOLLOWING and now_ns < self._next_write_ns:
             return None  # too soon after the last write: it waits for its slot (next_wakeup_ns)
+        waiting = []
         for frame, pose, recv_ns in src.history:
             if frame <= self._last_command_frame:
                 continue
@@ -280,9 +287,17 @@ class PlatformService(Core):
                     self._stale_counted = frame
                     self.counters.add("frames_stale")
                 continue
-            self._last_command_frame = frame
-            return self._blended_command(frame, pose, recv_ns, now_ns)
-        return None
+            waiting.append((frame, pose, recv_ns))
+        if not waiting:
+            return None
+        # Frame by frame while the seat keeps up (a jittery arrival waits a few ms for its slot);
+        # with more than MAX_BACKLOG waiting — a stream faster than the seat is written, or a
+        # stall — the newest goes out, so the lag never builds up.
+        frame, pose, recv_ns = waiting[-1] if len(waiting) > MAX_BACKLOG else waiting[0]
+        if len(waiting) > MAX_BACKLOG:
+            self.counters.add("frames_superseded", len(waiting) - 1)
+        self._last_command_frame = frame
+        return self._blended_command(frame, pose, recv_ns, now_ns)
 
     def _tick(self, now_ns: int, command: PoseCommand | None) -> list[tuple[str, Message]]:
         core = self.core
@@ -293,9 +308,6 @@ class PlatformService(Core):
             core.estop(now_ns)
             log.warning("local e-stop (SIGUSR1)")
         self._service_link(now_ns)
-        data = self.link.read() if self.link.is_open else b""
-        if data:
-            core.feed_serial(now_ns, data)
         result = core.step(now_ns, command)
         wrote_target = core.frames_sent != sent_before
         if wrote_target:
@@ -308,8 +320,16 @@ class PlatformService(Core):
             if self.link.write(result.serial):
                 write_ns = time.time_ns()  # the wall clock the bytes went out (a real write, so not injected)
                 self.counters.add("serial_writes")
+                if from_command and command is not None:
+                    # Arrival in this process (monotonic receive time) to bytes written.
+                    self._arrival_to_write_ns.append(time.monotonic_ns() - command.stamp_ns)
             else:
                 self._lost_link(now_ns)
+        # Feedback after the write: its Kalman filters cost more than the write itself, and
+        # they watch the motors; they never shape the command going out.
+        data = self.link.read() if self.link.is_open else b""
+        if data:
+            core.feed_serial(now_ns, data)
         out = self._drain_transitions(result)
         if command is not None or write_ns or now_ns >= self._next_state_ns:
             out.append(("state", self._state_msg(result.state, command, write_ns, command_frame)))
@@ -539,4 +559,17 @@ class PlatformService(Core):
             "sources": {k: {"frame": v.frame, "alive": v.alive} for k, v in self.sources.items()},
             "frames_sent": core.frames_sent if core else 0,
             "limits": self.config.limits.fingerprint(),
+            **_percentiles_us("arrival_to_write", list(self._arrival_to_write_ns)),
         }
+
+
+def _percentiles_us(name: str, values_ns: list[int]) -> dict[str, float]:
+    if not values_ns:
+        return {}
+    ordered = sorted(values_ns)
+
+    def pick(q: float) -> float:
+        return ordered[min(len(ordered) - 1, int(q * len(ordered)))] / 1e3
+
+    return {f"{name}_p50_us": pick(0.5), f"{name}_p99_us": pick(0.99), f"{name}_max_us": ordered[-1] / 1e3,
+            f"{name}_samples": float(len(ordered))}  # fmt: skip

@@ -48,7 +48,11 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
     link = os.path.join(tempfile.mkdtemp(prefix="drivesim-bench-"), "smc3")
     procs = [
         spawn(args, "run", "emulator", "--set", f'link="{link}"'),
-        spawn(args, "run", "platform", "--set", f'serial_port="{link}"', "--set", f"frame_rate_hz={rate:g}"),
+        # The seat is written at most at 100 Hz (what an SMC3 box takes); at a higher physics
+        # rate the platform writes the newest frame at each of its slots.
+        spawn(
+            args, "run", "platform", "--set", f'serial_port="{link}"', "--set", f"frame_rate_hz={min(rate, 100.0):g}"
+        ),
         spawn(args, "run", "cueing", "--instance", "study"),
         spawn(args, "run", "physics", "--set", f"rate_hz={rate:g}"),
     ]
@@ -97,6 +101,8 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
                         writes[item.msg.command_frame] = item.msg.write_stamp_ns
             status = bus.query("status", service="physics", instance="main").replies
             physics_missed = status[0][1].detail.get("missed_frames", -1) if status else -1
+            plat = bus.query("status", service="platform", instance="main").replies
+            arrival = {k: v for k, v in plat[0][1].detail.items() if k.startswith("arrival_to_write")} if plat else {}
     finally:
         for p in reversed(procs):
             stop(p)
@@ -110,6 +116,7 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
         "hop to platform + write": [(writes[f] - commanded[f]) / 1e3 for f in ok],
     }
     return {
+        "arrival_to_write": arrival,
         "stages": stages,
         "latency_us": lat,
         "frames": len(frames),
@@ -185,6 +192,7 @@ def main() -> None:
     print(f"# frame chain benchmark on {machine()}")
     rows = []
     stage_rows = []
+    arrival_rows = []
     with private_rig() as (cfg, args):
         for rate in (float(r) for r in opts.rates.split(",")):
             floor = floor_run(cfg, rate, min(opts.seconds, 30.0))
@@ -194,6 +202,12 @@ def main() -> None:
             lat = res["latency_us"]
             assert isinstance(lat, list)
             c50, c99, cmax = summary(lat)
+            arr = res["arrival_to_write"]
+            assert isinstance(arr, dict)
+            arrival_rows.append(
+                [f"{rate:g} Hz", int(arr.get("arrival_to_write_samples", 0)),
+                 *(arr.get(f"arrival_to_write_{q}_us", float("nan")) for q in ("p50", "p99", "max"))]
+            )  # fmt: skip
             stages = res["stages"]
             assert isinstance(stages, dict)
             stage_rows.append(
@@ -215,6 +229,11 @@ def main() -> None:
                     f"{c50 / f50:.2f}×" if f50 == f50 and f50 > 0 else "-",
                 ]
             )
+    print_table(
+        "Platform: command arrival in the process → bytes written on the serial line (µs)",
+        ["rate", "commands", "p50", "p99", "max"],
+        arrival_rows,
+    )
     print_table(
         "Where the time goes (p50 / p99 µs per stage, stamps taken by each process)",
         ["rate", *STAGES],

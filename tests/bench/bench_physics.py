@@ -21,8 +21,10 @@ from drivesim.services.physics.service import PhysicsParams, PhysicsService
 from tests.bench.common import machine, print_table, private_rig, spawn, stop, summary, wait_for
 from tests.bench.metronome import Metronome, MetronomeParams
 
+# Straight ahead at part throttle: the step-cost runs stay on the start straight (a car that
+# crashed would be cheap to step and flatter the figures; step_cost checks it did not).
 CONTROLS = Controls(
-    steering_wheel_angle=-0.02, throttle=0.6, brake=0.0, throttle_raw=0.6, brake_raw=0.0,
+    steering_wheel_angle=0.0, throttle=0.6, brake=0.0, throttle_raw=0.6, brake_raw=0.0,
     gear_selector=GearSelector.DRIVE,
 )  # fmt: skip
 
@@ -34,14 +36,18 @@ def step_cost(core_cls: type, params: object, frames: int) -> list[float]:
     core.start(clock.now_ns())
     inbox = Inbox()
     costs = []
+    out: list = []
     for _ in range(frames):
         clock.sleep_until(core.next_wakeup_ns(clock.now_ns()))
         now = clock.now_ns()
         inbox.put_latest("controls", Received(CONTROLS, "k", now, 0))
         t0 = time.perf_counter_ns()
-        core.step(now, inbox)
+        out = core.step(now, inbox)
         costs.append((time.perf_counter_ns() - t0) / 1e3)
         inbox.clear_step()
+    last = next((m for name, m in out if name == "state"), None)
+    if last is not None and (last.crashed or last.held or last.speed < 5.0):
+        raise RuntimeError(f"the car was not driving at the end of the step-cost run: {last}")
     return costs
 
 
@@ -77,7 +83,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="seconds per lateness run (default 60)")
     parser.add_argument("--rates", default="90,1000", help="frame rates to measure, Hz (default 90,1000)")
-    parser.add_argument("--frames", type=int, default=20_000, help="frames for the step-cost runs")
+    parser.add_argument(
+        "--frames", type=int, default=2_000, help="frames for the step-cost runs (on the start straight)"
+    )
+    parser.add_argument("--step-cost-only", action="store_true", help="skip the 60 s lateness runs")
     opts = parser.parse_args()
     rates = [float(r) for r in opts.rates.split(",")]
     print(f"# physics benchmark on {machine()}")
@@ -90,6 +99,8 @@ def main() -> None:
         rows.append([f"physics step at {rate:g} Hz", *summary(costs)])
     print_table("Step cost per frame (µs, in-process)", ["what", "p50", "p99", "max"], rows)
 
+    if opts.step_cost_only:
+        return
     rows = []
     with private_rig() as (cfg, args):
         for rate in rates:
