@@ -83,6 +83,7 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
             vs.drain()
             ps.drain()
             cs.drain()
+            inactive_states = 0
             starts: dict[int, int] = {}
             published: dict[int, int] = {}
             commanded: dict[int, int] = {}
@@ -99,6 +100,8 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
                 for item in ps.drain():
                     if item.msg.command_frame >= 0 and item.msg.write_stamp_ns:
                         writes[item.msg.command_frame] = item.msg.write_stamp_ns
+                    if item.msg.mode is not PlatformMode.ACTIVE:
+                        inactive_states += 1
             status = bus.query("status", service="physics", instance="main").replies
             physics_missed = status[0][1].detail.get("missed_frames", -1) if status else -1
             plat = bus.query("status", service="platform", instance="main").replies
@@ -116,6 +119,7 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
         "hop to platform + write": [(writes[f] - commanded[f]) / 1e3 for f in ok],
     }
     return {
+        "inactive_states": inactive_states,
         "arrival_to_write": arrival,
         "stages": stages,
         "latency_us": lat,
@@ -225,7 +229,7 @@ def main() -> None:
                     c99,
                     cmax,
                     f"{missed} ({100 * missed / max(1, frames):.2f} %)",
-                    res["not_written"],
+                    f"{res['not_written']} (seat not active in {res['inactive_states']} states)",
                     f"{c50 / f50:.2f}×" if f50 == f50 and f50 > 0 else "-",
                 ]
             )
