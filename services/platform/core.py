@@ -37,6 +37,7 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
+from drivesim.common.messages import PlatformMode as Mode  # the modes, defined once with the wire type
 from drivesim.services.platform import smc3
 from drivesim.services.platform.envelope import (
     NS_PER_S,
@@ -56,18 +57,6 @@ from drivesim.services.platform.kinematics import (
     counts_to_pose,
     pose_to_counts,
 )
-
-
-class Mode(Enum):
-    SILENT = "silent"
-    ARMING = "arming"
-    SOFT_START = "soft_start"
-    ACTIVE = "active"
-    PARKING = "parking"
-    PARKED = "parked"
-    ESTOP = "estop"
-    FAULT = "fault"
-
 
 MOVING_MODES = frozenset({Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING})
 

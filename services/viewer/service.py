@@ -44,7 +44,7 @@ from drivesim.common.messages import (
     VehicleState,
 )
 from drivesim.common.runtime import Call, CallResult, ControlError, Core, Inbox, Input, Output
-from drivesim.services.physics.track import Track, TrackSpecError, load_track, study_track
+from drivesim.services.physics.service import track_for
 from drivesim.services.viewer.driver import DriverServer, scene_blob
 from drivesim.services.viewer.operator import GRAVITY, OperatorView, Snapshot
 from drivesim.services.viewer.scene import build_track_scene, flatten
@@ -73,15 +73,6 @@ class ViewerParams(Params):
     def check(self) -> None:
         if len(self.eye) != 3:
             raise ConfigError("eye needs three numbers (x, y, z)", "eye")
-
-
-def _load_track(path: str) -> Track:
-    if not path:
-        return study_track()
-    try:
-        return load_track(path)
-    except (OSError, TrackSpecError) as exc:
-        raise ConfigError(f"cannot load the track: {exc}", "track") from None
 
 
 # action name -> (service param attribute or fixed service, op)
@@ -113,7 +104,7 @@ class ViewerService(Core):
     def __init__(self, params: Params, instance: str = "main") -> None:
         super().__init__(params, instance)
         p = self.p
-        self.track = _load_track(p.track)
+        self.track = track_for(p.track)
         self.scene = build_track_scene(self.track)
         self.skew = SkewMeter()
         self.operator: OperatorView | None = None

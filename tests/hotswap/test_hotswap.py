@@ -278,6 +278,14 @@ def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limit
         last_frame = run.last_frame("physics")
         assert wait_until(lambda: run.state_is(lambda s: s.command_frame >= last_frame), 5.0)
         status = bus.query("status", service="platform", instance="main").replies[0][1]
+        sent = int(status.detail["frames_sent"])
+
+        def emulator_caught_up() -> bool:
+            # The last writes may still sit in the pty when a busy emulator is asked.
+            reply = control(bus, "emulator", "frames", since_index=0, max=1)
+            return reply.ok and int(str(reply.result["total"])) >= sent
+
+        assert wait_until(emulator_caught_up, 5.0), "the emulator never received every write the platform made"
         writes, incomplete = emulator_writes(bus)
 
     vehicle = run.decoded("vehicle_state")

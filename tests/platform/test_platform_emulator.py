@@ -35,7 +35,8 @@ def test_targets_arrive_and_feedback_is_parsed(rig):
     emu, link = rig
     assert link.write(smc3.encode_targets([("A", 600), ("B", 450), ("C", 512)]))
     assert emu.wait_for(lambda e: e.targets == (600, 450, 512), 2.0)
-    assert emu.wait_for(lambda e: abs(e.positions[0] - 600) < 1 and abs(e.positions[1] - 450) < 1, 2.0)
+    # Settled on the targets exactly: the 8-bit read-back of 599.5 would already say 596.
+    assert emu.wait_for(lambda e: e.positions[0] == 600 and e.positions[1] == 450, 2.0)
     link.write(smc3.FEEDBACK_POLL + smc3.VERSION_QUERY)
     parser = smc3.ReplyParser()
     got = read_until(link, parser, lambda g: len(g) >= 4)
