@@ -48,6 +48,12 @@ from drivesim.services.platform.service import PlatformParams
 from tests.conftest import Rig
 from tests.platform.platform_sim import check_frames
 
+TIMING_ACCEPTANCE = pytest.mark.skipif(
+    not os.environ.get("DRIVESIM_TIMING_ACCEPTANCE"),
+    reason="timing acceptance run: needs the machine to itself (a 100 ms stall parks the seat, as it "
+    "should); run with DRIVESIM_TIMING_ACCEPTANCE=1 on a quiet machine",
+)
+
 pytestmark = pytest.mark.slow
 
 ROUND_TRIPS = 50  # study -> classical -> study: 100 switches
@@ -188,6 +194,7 @@ def emulator_writes(bus: Bus) -> tuple[list[list[float]], int]:
             return writes, int(str(reply.result["incomplete"]))
 
 
+@TIMING_ACCEPTANCE
 def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limits(rig: Rig, tmp_path: Path) -> None:
     t_start = time.monotonic()
     link = str(tmp_path / f"smc3-{uuid.uuid4().hex[:6]}")

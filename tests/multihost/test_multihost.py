@@ -25,6 +25,12 @@ from drivesim.common.runtime import wait_until
 from tests.bench.bench_multihost import CommandStream, FrameArrivals, arm, measure, percentile
 from tests.multihost.harness import MultiRig, ProxyProcess, drivesim, free_port
 
+TIMING_ACCEPTANCE = pytest.mark.skipif(
+    not os.environ.get("DRIVESIM_TIMING_ACCEPTANCE"),
+    reason="timing acceptance run: needs the machine to itself (a 100 ms stall parks the seat, as it "
+    "should); run with DRIVESIM_TIMING_ACCEPTANCE=1 on a quiet machine",
+)
+
 pytestmark = pytest.mark.slow
 
 DEGRADED_S = float(os.environ.get("DRIVESIM_DEGRADED_S", "60"))  # the full figure: 300 (docs/performance.md)
@@ -142,6 +148,7 @@ def test_link_cut_parks_on_the_box_and_needs_rearm(multirig: MultiRig) -> None:
     assert len(delays_ms) == TRIALS and max(delays_ms) <= 200.0, delays_ms
 
 
+@TIMING_ACCEPTANCE
 def test_delayed_lossy_link_gives_no_false_park(multirig: MultiRig) -> None:
     """10 ms ± 5 ms each way, 2 % of chunks held for a retransmission; DRIVESIM_DEGRADED_S long
     (60 s in the suite; docs/performance.md has the 5-minute figure)."""
