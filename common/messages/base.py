@@ -127,6 +127,63 @@ class _Compiled:
             if not has_default:
                 self.required.append(f.name)
         self.field_names = frozenset(name for name, _, _ in self.fields)
+        self.from_map, self.to_map = _generate_codecs(cls, hints, self.fields)
+
+
+_MISSING = object()
+
+# Inline tests that pass exactly what the checker would return unchanged; anything else (an
+# int for a float, a subclass, a bad value) goes to the checker, which converts it or raises
+# the error naming the field. Same results as calling the checkers, at a third of the cost.
+_FAST_TEST = {
+    float: "type(x) is float and x - x == 0.0",  # x - x is nan for inf and nan
+    int: "type(x) is int",
+    bool: "x is True or x is False",
+    str: "type(x) is str",
+}
+
+
+def _generate_codecs(
+    cls: type[Struct], hints: dict[str, Any], fields: list[tuple[str, Checker, bool]]
+) -> tuple[Callable[[Any, str], Any], Callable[[Any], dict[str, Any]]]:
+    """Compile one decoding and one encoding function for a message type.
+
+    A message is decoded per subscriber on every frame, so the per-field loop over checker
+    closures showed up on the frame path; straight-line code per type does the same work.
+    """
+    env: dict[str, Any] = {"_MISSING": _MISSING, "_FieldError": _FieldError, "_to_wire": _to_wire, "cls": cls}
+    dec = [
+        "def from_map(value, path):",
+        "    if not isinstance(value, dict):",
+        "        raise _FieldError(path, f'expected a map, got {type(value).__name__}')",
+        "    p = path + '.' if path else ''",
+        "    kw = {}",
+    ]
+    enc = []
+    for i, (name, checker, required) in enumerate(fields):
+        tp = hints[name]
+        env[f"c{i}"] = checker
+        dec.append(f"    x = value.get({name!r}, _MISSING)")
+        dec.append("    if x is not _MISSING:")
+        if tp in _FAST_TEST:
+            dec.append(f"        if not ({_FAST_TEST[tp]}):")
+            dec.append(f"            x = c{i}(x, p + {name!r})")
+        elif isinstance(tp, type) and issubclass(tp, enum.Enum):
+            env[f"e{i}"] = {m.value: m for m in tp}
+            dec.append(f"        m = e{i}.get(x) if type(x) is str else None")
+            dec.append(f"        x = m if m is not None else c{i}(x, p + {name!r})")
+        else:
+            dec.append(f"        x = c{i}(x, p + {name!r})")
+        dec.append(f"        kw[{name!r}] = x")
+        if required:
+            dec.append("    else:")
+            dec.append(f"        raise _FieldError(p + {name!r}, 'missing')")
+        # Plain fields go out as they are (the annotation is the contract, checked on decode).
+        enc.append(f"{name!r}: self.{name}" if tp in _FAST_TEST else f"{name!r}: _to_wire(self.{name})")
+    dec.append("    return cls(**kw)")
+    src = "\n".join(dec) + "\n\ndef to_map(self):\n    return {" + ", ".join(enc) + "}\n"
+    exec(compile(src, f"<codec {cls.__qualname__}>", "exec"), env)
+    return env["from_map"], env["to_map"]
 
 
 def _compile_type(tp: Any) -> tuple[Checker, dict[str, Any]]:
@@ -259,21 +316,13 @@ class Struct:
         return f"{cls.type_name()}.v{cls.VERSION}"
 
     def to_map(self) -> dict[str, Any]:
-        return {name: _to_wire(getattr(self, name)) for name, _, _ in self._spec().fields}
+        return self._spec().to_map(self)
 
     @classmethod
     def _from_map(cls: type[S], value: Any, path: str = "") -> S:
-        if not isinstance(value, dict):
-            raise _FieldError(path, f"expected a map, got {type(value).__name__}")
-        kwargs = {}
-        for name, checker, required in cls._spec().fields:
-            sub = f"{path}.{name}" if path else name
-            if name in value:
-                kwargs[name] = checker(value[name], sub)
-            elif required:
-                raise _FieldError(sub, "missing")
         # Unknown extra fields are ignored: adding a field is a compatible change.
-        return cls(**kwargs)
+        result: S = cls._spec().from_map(value, path)
+        return result
 
     @classmethod
     def from_map(cls: type[S], value: Any) -> S:
