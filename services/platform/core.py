@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from drivesim.common.messages import PlatformMode as Mode  # the modes, defined once with the wire type
@@ -257,7 +256,9 @@ class _MotorFeedback:
             dt = min(1.0, max(1e-4, (now_ns - self.last_ns) / NS_PER_S))
             kf = self.kf
             kf.F = np.array([[1.0, dt], [0.0, 1.0]])
-            kf.Q = Q_discrete_white_noise(dim=2, dt=dt, var=1e8)
+            # filterpy's Q_discrete_white_noise(dim=2, dt, var=1e8), written out: the library
+            # builds it through scipy's block_diag, three times the cost of the whole update.
+            kf.Q = np.array([[0.25 * dt**4, 0.5 * dt**3], [0.5 * dt**3, dt**2]]) * 1e8
             kf.predict()
             kf.update(np.array([[counts]]))
         self.last_ns = now_ns
