@@ -272,8 +272,12 @@ class ServiceShell:
         if self.lifecycle is not Lifecycle.RUNNING or self._stop.is_set():
             return
         with self._step_lock:
-            self._step_once(self.clock.now_ns())
-        self.waker.poke()  # the step may have moved the core's next deadline
+            now = self.clock.now_ns()
+            self._step_once(now)
+            keeps_deadlines = self.core.next_wakeup_ns(now) is not None
+        if keeps_deadlines:
+            self.waker.poke()  # the step may have moved the core's next deadline
+        # A core that runs only on triggers needs no loop step after one: it would be empty.
 
     def _on_alive(self, service: str, instance: str, alive: bool) -> None:
         if service in self.core.watch_services:
