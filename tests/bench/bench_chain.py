@@ -32,8 +32,10 @@ from drivesim.common.messages import (
     GearSelector,
     PlatformCommand,
     PlatformMode,
+    PlatformState,
     Pose,
     VehicleState,
+    decode,
     encode,
 )
 from tests.bench.bench_physics import CONTROLS
@@ -80,28 +82,22 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
 
             if not wait_for(active, 20):
                 raise RuntimeError("the platform did not become active")
-            vs.drain()
-            ps.drain()
-            cs.drain()
-            inactive_states = 0
-            starts: dict[int, int] = {}
-            published: dict[int, int] = {}
-            commanded: dict[int, int] = {}
-            writes: dict[int, int] = {}
+            # Measure with raw subscriptions, decoded after the run: the instrument must not
+            # spend the chain's two cores decoding every frame three times while it runs.
+            for sub in (vs, cs, ps):
+                sub.close()
+            raw: dict[str, list[bytes]] = {"vehicle": [], "command": [], "state": []}
+            for name, key in (
+                ("vehicle", bus.key("vehicle_state")),
+                ("command", bus.key("platform_command", instance="study")),
+                ("state", bus.key("platform_state")),
+            ):
+                bus.subscribe_raw(key, lambda sample, buf=raw[name]: buf.append(sample.payload.to_bytes()))
             end = time.monotonic() + seconds
             while time.monotonic() < end:
                 ctl.put(CONTROLS)
                 time.sleep(0.01)
-                for item in vs.drain():
-                    starts[item.msg.frame] = item.msg.frame_start_ns
-                    published[item.msg.frame] = item.msg.stamp_ns
-                for item in cs.drain():
-                    commanded[item.msg.frame] = item.msg.stamp_ns
-                for item in ps.drain():
-                    if item.msg.command_frame >= 0 and item.msg.write_stamp_ns:
-                        writes[item.msg.command_frame] = item.msg.write_stamp_ns
-                    if item.msg.mode is not PlatformMode.ACTIVE:
-                        inactive_states += 1
+            time.sleep(0.2)  # the last frames in flight
             status = bus.query("status", service="physics", instance="main").replies
             physics_missed = status[0][1].detail.get("missed_frames", -1) if status else -1
             plat = bus.query("status", service="platform", instance="main").replies
@@ -109,6 +105,21 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
     finally:
         for p in reversed(procs):
             stop(p)
+    inactive_states = 0
+    starts: dict[int, int] = {}
+    published: dict[int, int] = {}
+    commanded: dict[int, int] = {}
+    writes: dict[int, int] = {}
+    for state in (decode(VehicleState, b) for b in raw["vehicle"]):
+        starts[state.frame] = state.frame_start_ns
+        published[state.frame] = state.stamp_ns
+    for command in (decode(PlatformCommand, b) for b in raw["command"]):
+        commanded[command.frame] = command.stamp_ns
+    for plat in (decode(PlatformState, b) for b in raw["state"]):
+        if plat.command_frame >= 0 and plat.write_stamp_ns:
+            writes[plat.command_frame] = plat.write_stamp_ns
+        if plat.mode is not PlatformMode.ACTIVE:
+            inactive_states += 1
     frames = sorted(starts)
     lat = [(writes[f] - starts[f]) / 1e3 for f in frames if f in writes and starts[f]]
     span = frames[-1] - frames[0] + 1 if frames else 0
