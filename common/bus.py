@@ -48,6 +48,15 @@ _PRIORITY = {
 _CONGESTION = {Congestion.DROP: zenoh.CongestionControl.DROP, Congestion.BLOCK: zenoh.CongestionControl.BLOCK}
 
 
+def publisher_qos(t: Topic) -> dict[str, Any]:
+    """Zenoh publisher options for a topic's QoS (benchmarks' raw publishers use them too)."""
+    return {
+        "congestion_control": _CONGESTION[t.qos.congestion],
+        "priority": _PRIORITY[t.qos.priority.value],
+        "express": t.qos.express,
+    }
+
+
 def zenoh_config(
     z: ZenohSection,
     role: Role,
@@ -299,24 +308,27 @@ class Publisher(Generic[M]):
         self._bus = bus
         self.seq = 0
         self.rate = RateMeter()
-        q = topic_.qos
         self._z = bus.session.declare_publisher(
-            key,
-            encoding=zenoh.Encoding(wire_encoding(topic_.msg_type)),
-            congestion_control=_CONGESTION[q.congestion],
-            priority=_PRIORITY[q.priority.value],
-            express=q.express,
+            key, encoding=zenoh.Encoding(wire_encoding(topic_.msg_type)), **publisher_qos(topic_)
         )
 
     def put(self, msg: M) -> M:
+        self.send(self.stamp(msg))
+        return msg
+
+    def stamp(self, msg: M) -> M:
+        """Number and stamp ``msg`` as published now (``put`` is ``stamp`` then ``send``)."""
         if not isinstance(msg, self.type):
             raise TypeError(f"{self.topic.name} carries {self.type.__name__}, not {type(msg).__name__}")
         msg.seq = self.seq
         msg.stamp_ns = self._bus.clock.wall_ns()
         self.seq += 1
+        return msg
+
+    def send(self, msg: M) -> None:
+        """Encode and put a message already stamped; with BLOCK this may wait for the network."""
         self._z.put(encode(msg))
         self.rate.mark(self._bus.clock.now_ns())
-        return msg
 
     def put_raw(self, payload: bytes) -> None:
         """Put bytes as they are (replay, and tests that attack subscribers)."""
@@ -325,6 +337,76 @@ class Publisher(Generic[M]):
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self._z.undeclare()
+
+
+class BackgroundPublisher(Generic[M]):
+    """A publisher whose puts happen on a thread of its own, so a blocking put (a recorded key
+    on a congested or cut link) never holds the caller: the platform's watchdog loop publishes
+    its state through one. Messages are numbered when handed over; if more than ``maxlen``
+    wait, the oldest are dropped and counted, and show as sequence gaps in a recording."""
+
+    def __init__(self, pub: Publisher[M], maxlen: int = 256) -> None:
+        self.pub = pub
+        self.topic = pub.topic
+        self.rate = pub.rate
+        self.dropped = 0
+        self._queue: collections.deque[M] = collections.deque()
+        self._maxlen = maxlen
+        lock = threading.Lock()
+        self._work = threading.Condition(lock)  # something to send, or closed
+        self._idle = threading.Condition(lock)  # everything handed over was sent
+        self._busy = False
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=f"publish-{pub.topic.name}", daemon=True)
+        self._thread.start()
+
+    @property
+    def seq(self) -> int:
+        return self.pub.seq
+
+    def put(self, msg: M) -> M:
+        self.pub.stamp(msg)
+        with self._work:
+            if len(self._queue) >= self._maxlen:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(msg)
+            self._work.notify()
+        return msg
+
+    def _run(self) -> None:
+        while True:
+            with self._work:
+                while not self._queue and not self._closed:
+                    self._busy = False
+                    self._idle.notify_all()
+                    self._work.wait()
+                if not self._queue:
+                    return
+                msg = self._queue.popleft()
+                self._busy = True
+            try:
+                self.pub.send(msg)
+            except Exception:  # a closed session at shutdown: nothing more to send
+                log.debug("background put on %s failed", self.pub.key, exc_info=True)
+
+    def flush(self, timeout_s: float) -> bool:
+        """Wait until everything handed over was put (True) or the timeout passed."""
+        deadline = time.monotonic() + timeout_s
+        with self._idle:
+            while self._queue or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._idle.wait(left)
+        return True
+
+    def close(self) -> None:
+        with self._work:
+            self._closed = True
+            self._work.notify_all()
+        self._thread.join(1.0)
+        self.pub.close()
 
 
 @dataclass
@@ -404,6 +486,11 @@ class Bus:
     def publisher(self, topic_name: str, **values: str) -> Publisher[Any]:
         t = topic(topic_name)
         return self._track(Publisher(self, t, t.key_for(self.rig, **values)))
+
+    def background_publisher(self, topic_name: str, **values: str) -> BackgroundPublisher[Any]:
+        """A publisher that puts from its own thread (see :class:`BackgroundPublisher`)."""
+        t = topic(topic_name)
+        return self._track(BackgroundPublisher(Publisher(self, t, t.key_for(self.rig, **values))))
 
     def subscriber(
         self,

@@ -33,7 +33,7 @@ from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
-from drivesim.common.bus import Bus, Counters, Publisher, Received, Subscriber, Waker
+from drivesim.common.bus import BackgroundPublisher, Bus, Counters, Publisher, Received, Subscriber, Waker
 from drivesim.common.clock import Clock, ManualClock
 from drivesim.common.config import ConfigError, Params
 from drivesim.common.messages import (
@@ -72,8 +72,13 @@ class Input:
 
 @dataclass(frozen=True)
 class Output:
+    """One publication of a core. ``own_thread``: put from a thread of its own, so a blocking
+    put on a congested or cut link never holds the step (the platform's state: its loop runs
+    the watchdog)."""
+
     topic: str
     values: dict[str, str] = field(default_factory=dict)
+    own_thread: bool = False
 
 
 @dataclass(frozen=True)
@@ -235,7 +240,8 @@ class ServiceShell:
         self._pending: list[_Pending] = []
         self._pending_lock = threading.Lock()
         self._subs: dict[str, Subscriber[Any]] = {}
-        self._pubs: dict[str, Publisher[Any]] = {}
+        self._pubs: dict[str, Publisher[Any] | BackgroundPublisher[Any]] = {}
+        self._background: dict[str, BackgroundPublisher[Any]] = {}
         self._has_triggers = False
         self._consecutive_errors = 0
         self._alive_events: list[tuple[str, str, bool]] = []
@@ -259,7 +265,10 @@ class ServiceShell:
             )
             self._has_triggers |= spec.trigger
         for name, out in self.core.outputs().items():
-            self._pubs[name] = self.bus.publisher(out.topic, **out.values)
+            if out.own_thread:
+                self._pubs[name] = self._background[name] = self.bus.background_publisher(out.topic, **out.values)
+            else:
+                self._pubs[name] = self.bus.publisher(out.topic, **out.values)
         self._params_pub = self.bus.publisher("params", service=self.service, instance=self.instance)
         self.bus.queryable("status", self._on_status, service=self.service, instance=self.instance)
         self.bus.queryable("control", self._on_control, service=self.service, instance=self.instance)
@@ -302,6 +311,8 @@ class ServiceShell:
             counters[f"in:{n}:rejected"] = s.rejected
         for n, p in self._pubs.items():
             counters[f"out:{n}:sent"] = p.seq
+        for n, b in self._background.items():
+            counters[f"out:{n}:dropped"] = b.dropped
         return Status(
             service=self.service,
             instance=self.instance,
@@ -487,6 +498,9 @@ class ServiceShell:
             except Exception:
                 log.exception("%s stop failed", self.service)
             self._run_controls(self.clock.now_ns())
+        for name, pub in self._background.items():
+            if not pub.flush(timeout_s=1.0):
+                log.warning("%s: the last %s messages were not all sent", self.service, name)
         self._finish_calls(timeout_s=5.0)
         return code or self._exit_code
 

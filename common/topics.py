@@ -127,9 +127,6 @@ _SETPOINT = Qos(Priority.INTERACTIVE_HIGH, Congestion.BLOCK, express=True)
 _INPUT = Qos(Priority.INTERACTIVE_HIGH, Congestion.BLOCK, express=True)
 _RECORD = Qos(Priority.DATA, Congestion.BLOCK, express=False)
 _STATE = Qos(Priority.DATA_HIGH, Congestion.BLOCK, express=True)
-# The platform's loop publishes its state: on a cut link a BLOCK put would hold that loop (and
-# with it the watchdog's park) for up to 5 s, so the box's state is dropped rather than waited for.
-_ACTUATOR_STATE = Qos(Priority.DATA_HIGH, Congestion.DROP, express=True)
 _QUERY = Qos(Priority.DATA, Congestion.BLOCK, express=False)
 
 TOPICS: tuple[Topic, ...] = (
@@ -159,7 +156,7 @@ TOPICS: tuple[Topic, ...] = (
         "Platform pose command from one cueing instance, one per physics frame.",
     ),
     Topic(
-        "platform_state", "platform/state", PlatformState, Kind.PUB, 90.0, _ACTUATOR_STATE, True,
+        "platform_state", "platform/state", PlatformState, Kind.PUB, 90.0, _STATE, True,
         ("platform",), ("cueing", "experiment", "viewer"),
         "Commanded, limited and delivered pose, motor targets and feedback, mode, faults.",
     ),

@@ -44,9 +44,9 @@ def test_qos_rules_from_the_zenoh_measurements() -> None:
         if t.qos.priority is Priority.REAL_TIME:
             # Nothing blocking may share the real-time priority.
             assert t.qos.congestion is Congestion.DROP, t.name
-        elif t.recorded and t.kind is Kind.PUB and t.name != "platform_state":
-            # Recorded streams must not lose bursts. Except the box's own state: the platform's
-            # loop publishes it and must never wait on a cut link (the watchdog runs there).
+        elif t.recorded and t.kind is Kind.PUB:
+            # Recorded streams must not lose bursts (the platform puts its state from a thread
+            # of its own, so its watchdog loop never waits on a cut link).
             assert t.qos.congestion is Congestion.BLOCK, t.name
     # Nothing uses REAL_TIME: every frame-path key is recorded, so it blocks (see topics.py).
     assert [t.name for t in TOPICS if t.qos.priority is Priority.REAL_TIME] == []

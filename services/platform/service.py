@@ -183,7 +183,9 @@ class PlatformService(Core):
         }
 
     def outputs(self) -> dict[str, Output]:
-        return {"state": Output("platform_state"), "events": Output("platform_events")}
+        # The state is recorded and must not be dropped, but this loop runs the watchdog: its
+        # puts (which block on a congested link) go out from a thread of their own.
+        return {"state": Output("platform_state", own_thread=True), "events": Output("platform_events")}
 
     # -- lifecycle ---------------------------------------------------------------------------
 
