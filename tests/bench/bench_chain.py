@@ -25,7 +25,7 @@ import uuid
 
 import zenoh
 
-from drivesim.common.bus import Bus, zenoh_config
+from drivesim.common.bus import Bus, publisher_qos, zenoh_config
 from drivesim.common.config import RigConfig
 from drivesim.common.messages import (
     ControlRequest,
@@ -38,6 +38,7 @@ from drivesim.common.messages import (
     decode,
     encode,
 )
+from drivesim.common.topics import topic
 from tests.bench.bench_physics import CONTROLS
 from tests.bench.common import machine, print_table, private_rig, spawn, stop, summary, wait_for
 from tests.bench.metronome import FLOAT_FIELDS
@@ -149,7 +150,7 @@ def floor_run(cfg: RigConfig, rate: float, seconds: float) -> list[float]:
                                                algorithm="study", frame=1, stamp_ns=1, seq=1)))  # fmt: skip
     relay = subprocess.Popen(
         [sys.executable, "-m", "tests.bench.relay", cfg.zenoh.router, cfg.rig, f"{prefix}/a", f"{prefix}/b",
-         str(command_bytes)],
+         str(command_bytes), "platform_command"],
         env=child_env(), stdout=subprocess.PIPE,
     )  # fmt: skip
     lat: list[float] = []
@@ -165,12 +166,7 @@ def floor_run(cfg: RigConfig, rate: float, seconds: float) -> list[float]:
                     lat.append((time.time_ns() - sent) / 1e3)
 
             sink.declare_subscriber(f"{prefix}/b", on_sample)
-            pub = src.declare_publisher(
-                f"{prefix}/a",
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.INTERACTIVE_LOW,
-                express=True,
-            )
+            pub = src.declare_publisher(f"{prefix}/a", **publisher_qos(topic("vehicle_state")))
             time.sleep(1.0)  # let the relay's subscription reach us
             pad = bytes(state_bytes - 16)
             period = 1.0 / rate

@@ -1,11 +1,11 @@
 """The floor for the frame chain: a raw two-hop Zenoh relay with the chain's payload sizes.
 
-    python -m tests.bench.relay ROUTER RIG IN_KEY OUT_KEY OUT_BYTES
+    python -m tests.bench.relay ROUTER RIG IN_KEY OUT_KEY OUT_BYTES OUT_TOPIC
 
 Receives on IN_KEY and, for each sample, puts OUT_BYTES bytes on OUT_KEY whose first 16 bytes
-are copied from the input (the sender's sequence number and wall stamp). Same session mode
-(peer), QoS and express flags as the real chain, no decoding and no work: what is left is the
-cost of Zenoh, the processes and the machine.
+are copied from the input (the sender's sequence number and wall stamp), with the QoS of the
+registry's OUT_TOPIC. Same session mode (peer) and QoS as the real chain, no decoding and no
+work: what is left is the cost of Zenoh, the processes and the machine.
 """
 
 from __future__ import annotations
@@ -16,21 +16,20 @@ import threading
 
 import zenoh
 
-from drivesim.common.bus import zenoh_config
+from drivesim.common.bus import publisher_qos, zenoh_config
 from drivesim.common.config import RigConfig
+from drivesim.common.topics import topic
 
 
 def main(argv: list[str]) -> int:
-    router, rig, in_key, out_key, out_bytes = argv[0], argv[1], argv[2], argv[3], int(argv[4])
+    router, rig, in_key, out_key, out_bytes, out_topic = argv[0], argv[1], argv[2], argv[3], int(argv[4]), argv[5]
     cfg = RigConfig().with_overrides(rig=rig, router=router)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     pad = bytes(max(0, out_bytes - 16))
     with zenoh.open(zenoh_config(cfg.zenoh, "peer")) as session:
-        pub = session.declare_publisher(
-            out_key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True
-        )
+        pub = session.declare_publisher(out_key, **publisher_qos(topic(out_topic)))
 
         def on_sample(sample: zenoh.Sample) -> None:
             pub.put(sample.payload.to_bytes()[:16] + pad)
