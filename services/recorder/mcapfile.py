@@ -6,10 +6,16 @@ unit), so the sink's ``good`` offset — the end of the last write that fully su
 boundary. On a fault (disk full, device gone) :meth:`RecordingFile.salvage` cuts the file back to
 it and appends a minimal data end and footer: a valid MCAP without a summary, which the official
 reader opens by scanning.
+
+A ``.part`` file is *live* while its writer holds an exclusive ``flock`` on it: taken right after
+the file is created, before its first byte, and let go only once it has its final name (or the
+process dies, when the kernel lets go). :func:`claim_part` is the other side of that rule, for
+whoever wants to recover leftovers (see recover.py).
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import time
@@ -153,6 +159,13 @@ class RecordingFile:
     def __post_init__(self) -> None:
         self.part_path = self.path.with_name(self.path.name + PART_SUFFIX)
         self._fd = os.open(self.part_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        try:
+            # Blocking: a recoverer holds an empty file's lock only long enough to see it is empty.
+            fcntl.flock(self._fd, fcntl.LOCK_EX)
+        except BaseException:
+            os.close(self._fd)
+            self.part_path.unlink(missing_ok=True)
+            raise
         self.sink = RecordSink(self._fd)
         self._schemas: dict[str, int] = {}
         self.closed = False
@@ -219,8 +232,8 @@ class RecordingFile:
         """Write the summary and footer, sync, and rename to the final name."""
         self.writer.finish()
         os.fsync(self._fd)
+        os.replace(self.part_path, self.path)  # renamed while still locked: never seen as a leftover
         self._release()
-        os.replace(self.part_path, self.path)
         _fsync_dir(self.path.parent)
         return self.path
 
@@ -239,17 +252,44 @@ class RecordingFile:
         except OSError:
             self._release()
             return self.part_path
-        self._release()
         try:
-            os.replace(self.part_path, self.path)
+            os.replace(self.part_path, self.path)  # still locked, as in close()
         except OSError:
             return self.part_path
+        finally:
+            self._release()
         return self.path
 
     def _release(self) -> None:
         if not self.closed:
             self.closed = True
             os.close(self._fd)
+
+
+def claim_part(path: Path) -> tuple[int | None, str]:
+    """Take the lock of a leftover ``.part`` file: (a read-only descriptor holding it, "") or
+    (None, why not): "live" (a writer holds it), "empty" (a writer may have just created it and not
+    yet locked it: its first byte comes only after the lock), "gone" (renamed or removed meanwhile).
+    The caller closes the descriptor (which lets go of the lock) when done.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None, "gone"
+    why = "gone"
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held, now = os.fstat(fd), os.stat(path)
+        if (held.st_dev, held.st_ino) == (now.st_dev, now.st_ino):
+            if held.st_size > 0:
+                return fd, ""
+            why = "empty"
+    except BlockingIOError:
+        why = "live"
+    except OSError:
+        pass
+    os.close(fd)
+    return None, why
 
 
 def minimal_ending() -> bytes:

@@ -4,6 +4,9 @@ The damaged file is lexed record by record from the start: every complete record
 chunk whose data decompresses and passes its CRC is unpacked, and the first truncated record
 ends the scan. What was kept is written to a new file with the official writer, which rebuilds
 the indexes, statistics and summary. A ``drivesim.recovered`` metadata record says what happened.
+
+:func:`recover_leftover` is the same for a ``.part`` file found in a recorder's folder at start-up,
+taken only when no live writer holds its lock (see :func:`mcapfile.claim_part`).
 """
 
 from __future__ import annotations
@@ -23,9 +26,11 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer
 from tqdm import tqdm
 
-from drivesim.services.recorder.mcapfile import MCAP_MAGIC, PART_SUFFIX
+from drivesim.services.recorder.mcapfile import MCAP_MAGIC, PART_SUFFIX, claim_part
 
 _RECORD_HEAD = struct.Struct("<BQ")
+DAMAGED_SUFFIX = ".damaged"  # a recovered leftover that lost more than its cut-off tail, kept
+UNRECOVERABLE_SUFFIX = ".unrecoverable"  # a leftover that could not be recovered at all, kept
 
 
 class RecoverError(Exception):
@@ -45,6 +50,7 @@ class RecoverReport:
     attachments: int = 0
     bytes_read: int = 0
     bytes_dropped: int = 0  # the truncated tail
+    records_skipped: int = 0  # a record whose body did not parse
     was_complete: bool = False  # the source already had its footer
     problems: list[str] = field(default_factory=list)
 
@@ -61,9 +67,15 @@ class RecoverReport:
             "attachments": self.attachments,
             "bytes_read": self.bytes_read,
             "bytes_dropped": self.bytes_dropped,
+            "records_skipped": self.records_skipped,
             "was_complete": self.was_complete,
             "problems": self.problems,
         }
+
+    @property
+    def damaged(self) -> bool:
+        """More was lost than the cut-off tail: corrupt chunks, unreadable records, orphans."""
+        return bool(self.chunks_skipped or self.records_skipped or self.orphan_messages)
 
 
 def default_output(source: Path) -> Path:
@@ -138,6 +150,16 @@ def recover(source: Path, output: Path | None = None, progress: bool = False) ->
     report = RecoverReport(source, output)
     size = source.stat().st_size
     tmp = output.with_name(output.name + ".recovering")  # never the source's own .part name
+    try:
+        _rebuild(source, tmp, size, report, progress)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # no half-written output left behind
+        raise
+    os.replace(tmp, output)
+    return report
+
+
+def _rebuild(source: Path, tmp: Path, size: int, report: RecoverReport, progress: bool) -> None:
     with source.open("rb") as f:
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise RecoverError(f"{source} is not an MCAP file (bad magic)")
@@ -190,6 +212,7 @@ def recover(source: Path, output: Path | None = None, progress: bool = False) ->
                 except RecoverError:
                     raise
                 except Exception as exc:  # a record whose body does not parse: keep going past it
+                    report.records_skipped += 1
                     report.problems.append(f"skipped an unreadable record 0x{opcode:02x}: {type(exc).__name__}: {exc}")
             if writer is None:
                 raise RecoverError(f"{source} has no header record")
@@ -201,5 +224,80 @@ def recover(source: Path, output: Path | None = None, progress: bool = False) ->
             writer.finish()
             out.flush()
             os.fsync(out.fileno())
-    os.replace(tmp, output)
-    return report
+
+
+@dataclass
+class Leftover:
+    """What became of one ``.part`` file found in a recorder's folder."""
+
+    source: Path
+    state: str  # recovered, unrecoverable (set aside), failed (disk trouble), or left alone: live, empty, gone
+    report: RecoverReport | None = None
+    error: str = ""
+    kept_as: Path | None = None  # the source, renamed so it is not taken again, when it was kept
+
+    def as_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"source": str(self.source), "state": self.state}
+        if self.report is not None:
+            r = self.report
+            out |= {"output": str(r.output), "messages": r.messages, "channels": r.channels}
+            out |= {"bytes_dropped": r.bytes_dropped, "damaged": r.damaged}
+        if self.error:
+            out["error"] = self.error
+        if self.kept_as is not None:
+            out["kept_as"] = str(self.kept_as)
+        return out
+
+
+def leftover_parts(folder: Path) -> list[Path]:
+    """The ``NAME.mcap.part`` files in a folder, oldest name first (live ones included)."""
+    return sorted(p for p in Path(folder).glob("*.mcap" + PART_SUFFIX) if p.is_file())
+
+
+def recover_leftover(source: Path) -> Leftover:
+    """Recover a leftover ``.part`` file unless a live recorder holds it; never raises for a bad one.
+
+    Recovered: ``NAME.mcap`` is written and the ``.part`` removed, or kept as ``.part.damaged``
+    when more than the cut-off tail was lost. Not an MCAP file: kept as ``.part.unrecoverable``
+    with the error. Either way no later start takes it again. Failed on an I/O error (disk full
+    writing the output): left as it is for the next start. Live, empty or gone: left alone.
+    """
+    source = Path(source)
+    fd, why = claim_part(source)
+    if fd is None:
+        return Leftover(source, why)
+    try:
+        try:
+            report = recover(source)
+        except RecoverError as exc:  # the file itself: not MCAP, no header
+            kept, aside_error = _set_aside(source, UNRECOVERABLE_SUFFIX)
+            return Leftover(
+                source, "unrecoverable", error="; ".join(filter(None, [str(exc), aside_error])), kept_as=kept
+            )
+        except Exception as exc:  # the disk (full, read-only, I/O error): left as it is, for the next start
+            return Leftover(source, "failed", error=f"{type(exc).__name__}: {exc}; left as it is")
+        if report.damaged:
+            kept, aside_error = _set_aside(source, DAMAGED_SUFFIX)
+            return Leftover(source, "recovered", report, aside_error, kept)
+        try:
+            source.unlink()
+        except OSError as exc:
+            return Leftover(source, "recovered", report, f"cannot remove the source: {exc}", source)
+        return Leftover(source, "recovered", report)
+    finally:
+        os.close(fd)
+
+
+def _set_aside(source: Path, suffix: str) -> tuple[Path | None, str]:
+    """Rename under a name no later start takes again (never over an existing file)."""
+    n = 0
+    while True:
+        target = source.with_name(source.name + suffix + (f"-{n}" if n else ""))
+        if not target.exists():
+            break
+        n += 1
+    try:
+        os.replace(source, target)
+    except OSError as exc:
+        return source, f"left as it is, cannot rename it: {exc}"
+    return target, ""

@@ -1,5 +1,6 @@
 """The file layer without processes: sequence tracking, salvage after a write fault, recovery of a
-file cut at any byte, and the export helpers. Every file is read back with the official reader."""
+file cut at any byte, leftovers (a live writer's lock respected), and the export helpers. Every
+file is read back with the official reader."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from mcap.records import Channel
 from drivesim.common.messages import Controls, GearSelector, encode
 from drivesim.common.topics import topic
 from drivesim.services.recorder.export import csv_name, decode_payload, flatten, jsonable
-from drivesim.services.recorder.mcapfile import RecordingFile, SeqTracker, read_seq
-from drivesim.services.recorder.recover import RecoverError, default_output, recover
+from drivesim.services.recorder.mcapfile import RecordingFile, SeqTracker, claim_part, read_seq
+from drivesim.services.recorder.recover import RecoverError, default_output, leftover_parts, recover, recover_leftover
 from drivesim.services.recorder.summary import summarize
 
 KEY = "drivesim/lab/input/controls"
@@ -115,6 +116,65 @@ def test_recover_refuses_what_is_not_mcap(tmp_path) -> None:
     bad.write_bytes(b"not an mcap file at all")
     with pytest.raises(RecoverError, match="not an MCAP"):
         recover(bad)
+
+
+def test_leftovers_a_live_writers_part_is_never_taken_a_dead_ones_is_recovered_a_bad_one_set_aside(tmp_path) -> None:
+    live = _write(tmp_path / "live.mcap", 300, close=False)  # open: its writer holds the lock
+    live.flush()
+    live_size = live.part_path.stat().st_size
+    whole = tmp_path / "whole.mcap"
+    _write(whole, 1000, flush_every=100)
+    data = whole.read_bytes()
+    whole.unlink()
+    dead = tmp_path / "dead.mcap.part"
+    dead.write_bytes(data[: len(data) * 2 // 3])  # what a kill -9 leaves: cut inside a record
+    garbage = tmp_path / "garbage.mcap.part"
+    garbage.write_bytes(b"not an mcap file at all")
+    empty = tmp_path / "empty.mcap.part"
+    empty.touch()  # as a writer's file is between its creation and its lock
+    assert leftover_parts(tmp_path) == sorted([dead, empty, garbage, live.part_path])
+
+    results = {p.name: recover_leftover(p) for p in leftover_parts(tmp_path)}
+
+    assert results["live.mcap.part"].state == "live"
+    assert live.part_path.stat().st_size == live_size and not (tmp_path / "live.mcap").exists()
+    got = results["dead.mcap.part"]
+    assert got.state == "recovered" and got.report is not None and not got.report.damaged, got
+    assert got.report.output == tmp_path / "dead.mcap" and got.kept_as is None and not dead.exists()
+    seqs = _seqs(tmp_path / "dead.mcap")
+    assert seqs == list(range(len(seqs))) and 500 <= len(seqs) < 1000
+    bad = results["garbage.mcap.part"]
+    assert bad.state == "unrecoverable" and "not an MCAP file" in bad.error
+    assert bad.kept_as == tmp_path / "garbage.mcap.part.unrecoverable" and not garbage.exists()
+    assert bad.kept_as.read_bytes() == b"not an mcap file at all"
+    assert results["empty.mcap.part"].state == "empty" and empty.exists()
+    assert not list(tmp_path.glob("*.recovering"))
+    # Nothing is taken twice: what is left are the live file and the empty one.
+    assert leftover_parts(tmp_path) == [empty, live.part_path]
+
+    live.close()  # the live writer was not disturbed; its .part was renamed before the lock went
+    assert _seqs(tmp_path / "live.mcap") == list(range(300))
+    assert claim_part(live.part_path) == (None, "gone")
+
+
+def test_a_leftover_with_a_corrupt_chunk_is_recovered_and_its_source_kept(tmp_path) -> None:
+    whole = tmp_path / "w.mcap"
+    _write(whole, 2000, flush_every=100)
+    with whole.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) > 4
+    mid = summary.chunk_indexes[len(summary.chunk_indexes) // 2]
+    data = bytearray(whole.read_bytes())
+    data[mid.chunk_start_offset + mid.chunk_length - 20] ^= 0xFF  # inside its compressed records
+    part = tmp_path / "d.mcap.part"
+    part.write_bytes(bytes(data))
+    got = recover_leftover(part)
+    assert got.state == "recovered" and got.report is not None, got
+    assert got.report.damaged and got.report.chunks_skipped == 1
+    assert got.kept_as == tmp_path / "d.mcap.part.damaged" and got.kept_as.read_bytes() == data
+    assert not part.exists()
+    seqs = _seqs(tmp_path / "d.mcap")
+    assert 1800 <= len(seqs) < 2000 and seqs == sorted(set(seqs))
 
 
 def test_export_helpers() -> None:
