@@ -246,6 +246,7 @@ class ServiceShell:
         self._consecutive_errors = 0
         self._alive_events: list[tuple[str, str, bool]] = []
         self._step_lock = threading.RLock()  # the loop and trigger callbacks both step the core
+        self._loop_wake_ns: int | None = None  # the deadline the loop sleeps until (None: not sleeping on one)
         self._exit_code = 0
         self._calls: queue.Queue[Call | None] = queue.Queue()
         self._calls_in_flight = 0
@@ -283,10 +284,13 @@ class ServiceShell:
         with self._step_lock:
             now = self.clock.now_ns()
             self._step_once(now)
-            keeps_deadlines = self.core.next_wakeup_ns(now) is not None
-        if keeps_deadlines:
-            self.waker.poke()  # the step may have moved the core's next deadline
-        # A core that runs only on triggers needs no loop step after one: it would be empty.
+            wake = self.core.next_wakeup_ns(now)
+        # Wake the loop only if the step moved the core's deadline before the one the loop sleeps
+        # until: at 1000 Hz a poke per trigger costs two thread switches a frame for nothing. A
+        # core that runs only on triggers needs no loop step after one at all (it would be empty).
+        sleeping_until = self._loop_wake_ns
+        if wake is not None and (sleeping_until is None or wake < sleeping_until):
+            self.waker.poke()
 
     def _on_alive(self, service: str, instance: str, alive: bool) -> None:
         if service in self.core.watch_services:
@@ -481,7 +485,9 @@ class ServiceShell:
                 self.clock.sleep_until(now + timeout_ns)  # lockstep: jump to the deadline
             else:
                 # Wait for the deadline, but wake at once for a control request or a trigger.
+                self._loop_wake_ns = now + timeout_ns
                 seen = self.waker.wait(seen, timeout_ns / 1e9)
+                self._loop_wake_ns = None
             if self._stop.is_set():
                 break
             with self._step_lock:
