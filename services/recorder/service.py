@@ -13,6 +13,9 @@
 - A write fault (disk full, unwritable folder) stops recording cleanly: the file is cut back to its
   last complete record and stays readable; status shows ``last_error`` and ``write_faults``, and a
   ``fault`` event goes out on ``recorder/events``. The service keeps running; ``start`` retries.
+- Leftovers: at start, ``NAME.mcap.part`` files in ``output_dir`` that no live recorder holds (the
+  writer keeps an ``flock`` on its ``.part``) are rebuilt with ``recover.recover_leftover``, on a
+  background thread once the new file is open; status detail ``recovered_at_start`` says what.
 - Control operations: ``start`` (``session_id``, ``participant_id``), ``stop``, ``split``.
 """
 
@@ -40,11 +43,13 @@ from drivesim.common.runtime import ControlError, Core, Inbox, Output
 from drivesim.common.topics import find
 from drivesim.common.version import VERSION
 from drivesim.services.recorder.mcapfile import PART_SUFFIX, RecordingFile, SeqTracker, read_seq
+from drivesim.services.recorder.recover import Leftover, leftover_parts, recover_leftover
 
 log = logging.getLogger("drivesim.recorder")
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_\-]*$")
 _BATCH = 5000  # samples written between two looks at the flush/sync/rotation clocks
+_SHOWN = 20  # leftovers listed in status per kind (the counters count them all)
 MiB = 1024 * 1024
 
 
@@ -68,6 +73,11 @@ class RecorderParams(Params):
     attach: list[str] = param([], "files attached to every recording (rig file, protocol, ...)")
     context_timeout_s: float = param(
         1.0, "how long to wait for live services' parameters at each file start", unit="s", min=0.1, max=10.0
+    )
+    recover_at_start: bool = param(
+        True,
+        "at start, rebuild the .part files crashed recorders left in output_dir (in the background)",
+        live=False,
     )
 
     def check(self) -> None:
@@ -427,6 +437,8 @@ class RecorderService(Core):
         self._events: list[RecorderEvent] = []
         self._events_lock = threading.Lock()
         self._state: dict[str, Any] = {"recording": False, "path": "", "session_id": "", "participant_id": ""}
+        self._recovery: dict[str, Any] = {"state": "off", "recovered": [], "unrecovered": [], "live": []}
+        self._recovery_lock = threading.Lock()
 
     @property
     def p(self) -> RecorderParams:
@@ -446,10 +458,81 @@ class RecorderService(Core):
         self._writer = _Writer(self)
         self._thread = threading.Thread(target=self._writer.run, name="recorder-writer", daemon=True)
         self._thread.start()
+        first: _Command | None = None
         if self.p.autostart:
-            self._submit("start", {"reason": "autostart"}, wait_s=0)
+            first = _Command("start", {"reason": "autostart"})
+            self.queue.put(first)
         self.bus.subscribe_raw(f"{self.bus.prefix}/**", self._on_sample)
+        if self.p.recover_at_start:
+            self._recovery["state"] = "waiting"
+            threading.Thread(
+                target=self._recover_leftovers, args=(first,), name="recorder-recover", daemon=True
+            ).start()
         return []
+
+    # -- leftovers of crashed recorders (its own thread) -------------------------
+
+    def _recover_leftovers(self, first: _Command | None) -> None:
+        """Rebuild the ``.part`` files no live recorder holds; a bad one is reported, never fatal."""
+        if first is not None:
+            first.done.wait(10.0)  # the new session's file opens first: recovery never delays it
+        self._recovery["state"] = "running"
+        folder = Path(self.p.output_dir)
+        try:
+            parts = leftover_parts(folder) if folder.is_dir() else []
+        except OSError as exc:
+            parts = []
+            self.counters.add("leftovers_failed")
+            log.error("cannot look for leftover recordings in %s: %s", folder, exc)
+        own = self._writer.files if self._writer else []
+        for part in parts:
+            if str(part)[: -len(PART_SUFFIX)] in own:
+                continue  # this recorder's own open file (locked, so it would be skipped anyway)
+            try:
+                result = recover_leftover(part)
+            except Exception as exc:  # recover_leftover reports bad files itself; this is a bug
+                log.exception("recovering %s failed", part)
+                result = Leftover(part, "failed", error=f"{type(exc).__name__}: {exc}")
+            self._note_leftover(result)
+        self._recovery["state"] = "done"
+
+    def _note_leftover(self, result: Leftover) -> None:
+        r, name = result.report, result.source.name
+        if result.state == "recovered" and r is not None:
+            self.counters.add("leftovers_recovered")
+            kind = "recovered"
+            log.info(
+                "recovered leftover %s into %s: %d messages kept on %d channels, %d bytes of cut-off tail dropped%s",
+                result.source,
+                r.output,
+                r.messages,
+                r.channels,
+                r.bytes_dropped,
+                f"; damaged, source kept as {result.kept_as.name}" if r.damaged and result.kept_as else "",
+            )
+            for problem in r.problems:
+                log.info("  %s: %s", name, problem)
+            if result.error:
+                log.warning("leftover %s: %s", result.source, result.error)
+        elif result.state in ("unrecoverable", "failed"):
+            self.counters.add(f"leftovers_{result.state}")
+            kind = "unrecovered"
+            text = f"leftover {result.source} not recovered: {result.error}"
+            if result.kept_as is not None:
+                text += f"; kept as {result.kept_as.name}"
+            log.error("%s", text)
+            self.last_error = text
+        elif result.state == "live":
+            self.counters.add("leftovers_live")
+            kind = "live"
+            log.info("left %s alone: another recorder is writing it", name)
+        else:  # empty (nothing to recover, or a file another recorder is just creating) or gone
+            log.info("left %s alone: %s", name, "empty, nothing written yet" if result.state == "empty" else "gone")
+            return
+        with self._recovery_lock:
+            shown = self._recovery[kind]
+            if len(shown) < _SHOWN:
+                shown.append(result.as_dict() if kind != "live" else str(result.source))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # A Zenoh thread: take the receive time and hand over, nothing else.
@@ -574,6 +657,11 @@ class RecorderService(Core):
                 for k, t in trackers.items()
             }
             detail["files"] = list(w.files[-5:])
+        with self._recovery_lock:
+            detail["recovery_at_start"] = self._recovery["state"]
+            detail["recovered_at_start"] = list(self._recovery["recovered"])
+            detail["unrecovered_at_start"] = list(self._recovery["unrecovered"])
+            detail["live_partials_skipped"] = list(self._recovery["live"])
         return detail
 
 

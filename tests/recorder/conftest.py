@@ -49,8 +49,8 @@ def channel_received(bus: Bus, key: str) -> int:
     return int(ch.get(key, {}).get("received", 0))
 
 
-def start_recorder(rig: Rig, out: Path, *sets: str) -> subprocess.Popen[bytes]:
-    args = ["run", "recorder", "--set", f"output_dir={out}"]
+def start_recorder(rig: Rig, out: Path, *sets: str, instance: str = "main") -> subprocess.Popen[bytes]:
+    args = ["run", "recorder", "--instance", instance, "--set", f"output_dir={out}"]
     for s in sets:
         args += ["--set", s]
     return rig.drivesim(*args)
