@@ -8,7 +8,13 @@ The crypto is the ``cryptography`` package's; nothing here is hand-rolled.
 
 ``check`` explains what is wrong with a folder: a missing identity, a certificate from another
 CA, an expired (or not yet valid) one, a key that does not belong to its certificate, a CN that
-is not the identity, a router certificate that does not name the router's address.
+is not the identity, a router certificate that does not name the router's address. With
+``--online`` it then opens a TLS link to the rig's router with the folder's certificates, which
+tells a stopped router, a blocked port and certificates of another CA apart (a host's folder
+copied from a second ``init`` looks fine on its own).
+
+A host's folder holds ``ca.pem`` but not ``ca.key``; ``init`` refuses to issue there rather than
+make a second CA that would lock the host out.
 """
 
 from __future__ import annotations
@@ -17,10 +23,12 @@ import argparse
 import datetime
 import ipaddress
 import os
+import socket
+import ssl
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from cryptography import x509
 from cryptography.exceptions import InvalidSignature
@@ -28,8 +36,10 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from drivesim.common.config import RigConfig, endpoint_host
+from drivesim.common.config import ConfigError, RigConfig, endpoint_host
 from drivesim.common.security import OPERATOR, ROUTER, cert_paths, rig_identities
+
+T = TypeVar("T")
 
 CA_DAYS = 3650
 LEAF_DAYS = 825
@@ -158,7 +168,16 @@ def init(folder: Path, identities: Iterable[str], addresses: Iterable[str], days
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
     ca_pem, ca_key_path = folder / "ca.pem", folder / "ca.key"
-    if ca_pem.exists() and ca_key_path.exists():
+    if ca_pem.exists() and not ca_key_path.exists():
+        # A host's copy (ca.pem without ca.key): making a new CA here would silently orphan
+        # every certificate already in the folder and on the other hosts.
+        raise ConfigError(
+            f"{ca_pem} is here but not its key ca.key, so no certificate can be issued here: issue it "
+            "where the rig's CA was made (drivesim certs init CA_DIR --identity NAME --config RIG) and "
+            f"copy NAME.pem and NAME.key into {folder}. To start a new CA instead (every host then needs "
+            f"new certificates), remove {ca_pem} first"
+        )
+    if ca_pem.exists():
         ca_cert = x509.load_pem_x509_certificate(ca_pem.read_bytes())
         loaded = serialization.load_pem_private_key(ca_key_path.read_bytes(), password=None)
         if not isinstance(loaded, ec.EllipticCurvePrivateKey):
@@ -200,13 +219,34 @@ def _verify_signed_by(cert: x509.Certificate, ca: x509.Certificate) -> bool:
     return True
 
 
-def check(folder: Path, identities: Iterable[str], router_address: str = "") -> list[Finding]:
-    """One finding per problem (or one 'ok' per identity)."""
+def reissue_hint(folder: Path, identity: str, config: str = "") -> str:
+    """How to get a good certificate for ``identity`` into ``folder``: issue it here if the CA's
+    key is here, else where the CA was made, and copy it (a host's folder has no ca.key)."""
+    rig = f" --config {config}" if config else ""
+    if (folder / "ca.key").exists():
+        return f"re-issue it: drivesim certs init {folder} --identity {identity}{rig}"
+    return (
+        f"re-issue it where the rig's CA was made (drivesim certs init CA_DIR --identity {identity}{rig}) "
+        f"and copy {identity}.pem and {identity}.key from there into {folder}"
+    )
+
+
+def check(folder: Path, identities: Iterable[str], router_address: str = "", config: str = "") -> list[Finding]:
+    """One finding per problem (or one 'ok' per identity). ``config``: the rig file, named in
+    the advice given (certificates must name the rig's hosts)."""
     found: list[Finding] = []
     now = _now()
     ca_path = folder / "ca.pem"
     if not ca_path.exists():
-        return [Finding("ca", False, f"{ca_path} is missing: run drivesim certs init {folder}")]
+        rig = f" --config {config}" if config else " --config RIG"
+        return [
+            Finding(
+                "ca",
+                False,
+                f"{ca_path} is missing: copy ca.pem from the folder where the rig's CA was made, with this "
+                f"host's certificates (a new rig makes its CA with drivesim certs init CA_DIR{rig})",
+            )
+        ]
     try:
         ca = _load_cert(ca_path)
     except ValueError as exc:
@@ -217,7 +257,8 @@ def check(folder: Path, identities: Iterable[str], router_address: str = "") -> 
     if ca.not_valid_after_utc < now:
         found.append(Finding("ca", False, f"the CA expired on {ca.not_valid_after_utc:%Y-%m-%d}: make a new one"))
     for identity in identities:
-        found.extend(_check_identity(folder, identity, ca, now, router_address if identity == ROUTER else ""))
+        address = router_address if identity == ROUTER else ""
+        found.extend(_check_identity(folder, identity, ca, now, address, reissue_hint(folder, identity, config)))
     return found
 
 
@@ -230,10 +271,9 @@ def _has(cert: x509.Certificate, ext: type[x509.ExtensionType]) -> bool:
 
 
 def _check_identity(
-    folder: Path, identity: str, ca: x509.Certificate, now: datetime.datetime, address: str
+    folder: Path, identity: str, ca: x509.Certificate, now: datetime.datetime, address: str, redo: str
 ) -> list[Finding]:
     cert_path, key_path = (Path(p) for p in cert_paths(str(folder), identity))
-    redo = f"re-issue it: drivesim certs init {folder} --identity {identity}"
     missing = [p.name for p in (cert_path, key_path) if not p.exists()]
     if missing:
         return [Finding(identity, False, f"missing identity: no {' and no '.join(missing)}; {redo}")]
@@ -250,7 +290,10 @@ def _check_identity(
     if cns != [identity]:
         problems.append(f"its CN is {cns} but the ACL knows this identity as {identity!r}")
     if cert.issuer != ca.subject or not _verify_signed_by(cert, ca):
-        problems.append(f"wrong CA: not signed by {folder / 'ca.pem'} (issuer {cert.issuer.rfc4514_string()})")
+        problems.append(
+            f"wrong CA: not signed by {folder / 'ca.pem'} (a CA made twice? ca.pem and every NAME.pem/.key "
+            "must come from the same drivesim certs init folder)"
+        )
     if cert.not_valid_after_utc < now:
         problems.append(f"expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC")
     elif cert.not_valid_before_utc > now:
@@ -284,6 +327,87 @@ def _names_address(cert: x509.Certificate, address: str) -> bool:
         return address in san.get_values_for_type(x509.DNSName)
 
 
+# ---------------------------------------------------------------- online check
+
+PROBE_TIMEOUT_S = 3.0
+
+
+def probe_router(
+    folder: Path, identity: str, endpoint: str, router_host: str = "", timeout_s: float = PROBE_TIMEOUT_S
+) -> Finding:
+    """Open a mutual-TLS link to the rig's router with ``identity``'s certificate, as a service
+    of this host would, and say what stops it: nothing listening, no route, a router
+    certificate of another CA or not naming its address, or this certificate refused."""
+    name = f"link {identity}"
+    host, _, port_text = endpoint.partition("/")[2].split("#")[0].split("?")[0].rpartition(":")
+    host = host.strip("[]")
+    try:
+        port = int(port_text)
+    except ValueError:
+        return Finding(name, False, f"cannot tell the router's address and port from {endpoint!r}")
+    connect_to = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    cert, key = cert_paths(str(folder), identity)
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    try:
+        ctx.load_verify_locations(str(folder / "ca.pem"))
+        ctx.load_cert_chain(cert, key)
+    except (OSError, ssl.SSLError) as exc:
+        return Finding(name, False, f"cannot load ca.pem or {identity}.pem/.key from {folder}: {exc}")
+    where = f"{connect_to}:{port}"
+    try:
+        raw = socket.create_connection((connect_to, port), timeout=timeout_s)
+    except ConnectionRefusedError:
+        return Finding(
+            name, False, f"nothing listens at {where}: start the router's host first (drivesim up --host "
+            f"{router_host or 'HOST'} there)"
+        )  # fmt: skip
+    except OSError as exc:
+        return Finding(
+            name,
+            False,
+            f"no TCP link to {where} ({exc.strerror or exc}): check the cable, this host's address and a "
+            f"firewall between the hosts (TCP {port} to {connect_to} must be open from here)",
+        )
+    try:
+        with raw, ctx.wrap_socket(raw, server_hostname=connect_to) as tls:
+            tls.settimeout(min(1.5, timeout_s))
+            try:
+                # The router says nothing to a client that has not spoken Zenoh yet, unless it
+                # refuses our certificate (a TLS alert) after the handshake.
+                data = tls.recv(1)
+            except TimeoutError:
+                data = None
+            if data == b"":
+                return Finding(name, False, f"the router at {where} closed the link after the handshake")
+    except ssl.SSLCertVerificationError as exc:
+        why = exc.verify_message or str(exc)
+        if "issuer" in why:
+            text = (
+                f"the router at {where} presents a certificate not signed by {folder / 'ca.pem'}: the router's "
+                "certificates and this host's come from different CAs (a CA made twice?); copy ca.pem and this "
+                "host's NAME.pem/.key again from the folder where the rig's CA was made"
+            )
+        elif "mismatch" in why:
+            text = (
+                f"the router's certificate does not name {connect_to}: re-issue it with the rig file "
+                "(drivesim certs init CA_DIR --identity router --config RIG) and copy it to the router's host"
+            )
+        else:
+            text = f"the router's certificate is refused: {why}"
+        return Finding(name, False, text)
+    except ssl.SSLError as exc:
+        return Finding(
+            name,
+            False,
+            f"the router at {where} refused {identity}.pem ({exc.reason or exc}): it is not signed by the "
+            "router's CA; copy ca.pem and this host's NAME.pem/.key again from the folder where the rig's CA "
+            "was made",
+        )
+    except OSError as exc:
+        return Finding(name, False, f"the TLS link to {where} failed: {exc}")
+    return Finding(name, True, f"mutual TLS with the router at {where}: each side accepts the other's certificate")
+
+
 # ---------------------------------------------------------------- CLI
 
 
@@ -293,8 +417,6 @@ def host_identities(cfg: RigConfig, host: str) -> list[str]:
 
     profile = load_profile(cfg.profile)
     if host not in profile.hosts():
-        from drivesim.common.config import ConfigError
-
         raise ConfigError(f"profile {profile.name} has no host {host!r}; its hosts: {', '.join(profile.hosts())}")
     names = {p.service for p in profile.processes if p.host == host} | {OPERATOR}
     if profile.router_host == host:
@@ -308,6 +430,20 @@ def _all_identities() -> list[str]:
     return rig_identities(SERVICES)
 
 
+def _readable(fn: Callable[[], T]) -> T:
+    """Run a command; a folder or file it may not read or write is a clear error, not a traceback."""
+    try:
+        return fn()
+    except PermissionError as exc:
+        raise ConfigError(
+            f"{exc.filename}: {exc.strerror}. The certificate folder is private to the user who made it "
+            "(folder 0700, keys 0600): run drivesim as that user (the systemd units run as root: use sudo), "
+            "or chown -R the folder to the user who runs the rig"
+        ) from None
+    except OSError as exc:
+        raise ConfigError(f"{exc.filename or ''}: {exc.strerror or exc}") from None
+
+
 def cmd_init(args: argparse.Namespace) -> int:
     from drivesim.services.cli import load_config
 
@@ -315,10 +451,21 @@ def cmd_init(args: argparse.Namespace) -> int:
     identities = args.identity or _all_identities()
     addresses = [*rig_addresses(cfg), *args.san]
     folder = Path(args.dir)
-    issued = init(folder, identities, addresses, args.days)
+    issued = _readable(lambda: init(folder, identities, addresses, args.days))
     print(f"{folder}: CA ca.pem, certificates for {', '.join(issued)}")
     print(f"every certificate names: {', '.join(dict.fromkeys(addresses))}")
-    print("keep ca.key off the rig's machines; copy ca.pem and each host's own NAME.pem/NAME.key to it")
+    if cfg is not None and not args.identity:
+        from drivesim.services.launcher import load_profile
+
+        print("copy to each host's certificate folder ([zenoh] certs in the rig file) only what it needs:")
+        for host in load_profile(cfg.profile).hosts():
+            files = ["ca.pem", *(f"{i}.{ext}" for i in host_identities(cfg, host) for ext in ("pem", "key"))]
+            print(f"  {host}: {' '.join(files)}")
+    if cfg is not None and cfg.zenoh.certs and Path(cfg.zenoh.certs).resolve() == folder.resolve():
+        print(f"note: {folder} is the rig's certificate folder itself; move ca.key (with a copy of ca.pem) to a "
+              "folder of its own, where certificates are issued, and keep it off the rig's machines")  # fmt: skip
+    else:
+        print("keep ca.key here, off the rig's machines: it is needed only to issue certificates")
     return 0
 
 
@@ -326,16 +473,24 @@ def cmd_check(args: argparse.Namespace) -> int:
     from drivesim.services.cli import load_config
 
     cfg = load_config(args) if (args.config or os.environ.get("DRIVESIM_CONFIG")) else None
+    if (args.host or args.online) and cfg is None:
+        what = "--host" if args.host else "--online"
+        raise ConfigError(f"{what} needs the rig file (--config or $DRIVESIM_CONFIG) to know the profile and router")
     if args.host:
-        if cfg is None:
-            from drivesim.common.config import ConfigError
-
-            raise ConfigError("--host needs the rig file (--config or $DRIVESIM_CONFIG) to know the profile")
+        assert cfg is not None
         identities = host_identities(cfg, args.host)
     else:
         identities = args.identity or _all_identities()
     router_address = endpoint_host(cfg.zenoh.router) if cfg is not None else ""
-    findings = check(Path(args.dir), identities, router_address)
+    config = cfg.source if cfg is not None else ""
+    folder = Path(args.dir)
+    findings = _readable(lambda: check(folder, identities, router_address, config))
+    if args.online and cfg is not None and all(f.ok for f in findings):
+        probe_as = OPERATOR if OPERATOR in identities else identities[0]
+        from drivesim.services.launcher import load_profile
+
+        router_host = load_profile(cfg.profile).router_host
+        findings.append(probe_router(folder, probe_as, cfg.zenoh.router, router_host))
     for f in findings:
         print(f"{'ok     ' if f.ok else 'PROBLEM'} {f.identity:<11} {f.text}")
     bad = [f for f in findings if not f.ok]
@@ -359,5 +514,11 @@ def register(subparsers: Any, rig_options: Callable[[argparse.ArgumentParser], N
     check_p.add_argument("dir", metavar="DIR")
     check_p.add_argument("--host", help="check only what this host of the profile needs")
     check_p.add_argument("--identity", action="append", default=[], help="only this identity (repeatable)")
+    check_p.add_argument(
+        "--online",
+        action="store_true",
+        help="then open a TLS link to the rig's router with these certificates (the router must be up): tells a "
+        "stopped router, a blocked port and certificates of another CA apart",
+    )
     rig_options(check_p)
     check_p.set_defaults(func=cmd_check)
