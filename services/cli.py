@@ -176,7 +176,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     setup_logging(f"{core.service}/{core.instance}", args.log)
     role = args.mode or cfg.zenoh.mode
     # On a secured rig the session presents the service's own certificate (CN = service name).
-    with Bus.open(cfg, role, identity=core.service) as bus:
+    try:
+        bus = Bus.open(cfg, role, identity=core.service)
+    except ConfigError:
+        raise
+    except Exception as exc:  # zenoh raises its own error type for an unreachable router
+        raise ConfigError(unreachable(cfg, exc, core.service)) from None
+    with bus:
         return run_core(core, bus, SystemClock())
 
 
@@ -187,6 +193,25 @@ def cmd_router(args: argparse.Namespace) -> int:
     return run_router(load_config(args), args.listen)
 
 
+def unreachable(cfg: RigConfig, exc: Exception, identity: str) -> str:
+    """Why a session could not open, and what to run to find out on a secured rig."""
+    text = f"cannot reach the rig's router at {cfg.zenoh.router}: {str(exc).split(' at /')[0].rstrip('.! ')}"
+    if not cfg.zenoh.secure:
+        return text + " (is the router up? drivesim up starts it)"
+    config = f" --config {cfg.source}" if cfg.text else ""
+    try:
+        from drivesim.services.launcher import load_profile
+
+        router_host = load_profile(cfg.profile).router_host
+    except ConfigError:
+        router_host = "HOST"
+    return (
+        f"{text}. Is the router's host up (drivesim up --host {router_host})? To tell a stopped router, a "
+        f"blocked port and certificates of another CA apart, run: drivesim certs check {cfg.zenoh.certs}{config} "
+        f"--identity {identity} --online"
+    )
+
+
 def tool_bus(args: argparse.Namespace) -> Any:
     """A client session to the rig for a command-line tool, with a clear error if unreachable."""
     from drivesim.common.bus import Bus
@@ -195,7 +220,7 @@ def tool_bus(args: argparse.Namespace) -> Any:
     try:
         return Bus.open(cfg, "client")
     except Exception as exc:  # zenoh raises its own error type for an unreachable router
-        raise ConfigError(f"cannot reach the rig's router at {cfg.zenoh.router}: {exc}") from None
+        raise ConfigError(unreachable(cfg, exc, "operator")) from None
 
 
 def cmd_status(args: argparse.Namespace) -> int:

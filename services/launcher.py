@@ -223,7 +223,8 @@ class Launcher:
         check_hosts(profile, cfg)
         if not self.children:
             raise ConfigError(
-                f"profile {profile.name} runs nothing on host {host!r}; its hosts: {', '.join(profile.hosts())}"
+                f"profile {profile.name} runs nothing on host {host!r}; its hosts: {', '.join(profile.hosts())} "
+                "(start this machine's part with --host NAME)"
             )
 
     def _start(self, child: Child) -> None:
