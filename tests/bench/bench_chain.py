@@ -1,6 +1,6 @@
 """The whole frame chain, measured: physics → cueing → platform → bytes on the serial line.
 
-    python -m tests.bench.bench_chain [--seconds 60] [--rates 90,1000]
+    python -m tests.bench.bench_chain [--seconds 60] [--rates 90,1000] [--viewer]
 
 Physics, cueing and the platform run as separate processes (the platform on the SMC3
 emulator's pseudo-terminal, through pyserial), joined by a real router. For each physics frame
@@ -9,11 +9,16 @@ when physics started the frame (all on one host, so the two clocks are the same 
 
 The floor, in the same run: a raw two-hop Zenoh relay (this process → relay process → this
 process) with the chain's payload sizes, the same QoS and the same rate, doing no work.
+
+``--viewer`` runs the chain twice more per rate: with the viewer service running and no page
+open (what the embedded default does when nobody looks), and with its driver and operator pages
+open in headless Chromium on the same two cores (software WebGL: the worst case, not a rig's).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import struct
 import subprocess
@@ -22,6 +27,7 @@ import tempfile
 import threading
 import time
 import uuid
+from typing import Any
 
 import zenoh
 
@@ -47,9 +53,18 @@ from tests.conftest import child_env
 STAGES = ("physics step + publish", "hop to cueing + cueing step", "hop to platform + write")
 
 
-def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> dict[str, object]:
+VIEWER_MODES = {
+    "none": "no viewer",
+    "service": "viewer running, no page open",
+    "pages": "viewer + driver and operator pages in headless Chromium",
+}
+
+
+def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float, viewer: str = "none") -> dict[str, object]:
     link = os.path.join(tempfile.mkdtemp(prefix="drivesim-bench-"), "smc3")
+    pages = contextlib.ExitStack()
     procs = [
+        *([spawn(args, "run", "viewer", "--set", "port=0", "--set", "driver_port=0")] if viewer != "none" else []),
         spawn(args, "run", "emulator", "--set", f'link="{link}"'),
         # The seat is written at most at 100 Hz (what an SMC3 box takes); at a higher physics
         # rate the platform writes the newest frame at each of its slots.
@@ -67,6 +82,8 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
             ctl = bus.publisher("controls")
             if not wait_for(lambda: ps.received > 0 and vs.received > 0, 30):
                 raise RuntimeError("the chain did not start")
+            if viewer == "pages":
+                _open_pages(bus, pages)  # before arming: Chromium's start alone can stall the chain
 
             def arm() -> bool:
                 ctl.put(CONTROLS)
@@ -104,6 +121,7 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float) -> d
             plat = bus.query("status", service="platform", instance="main").replies
             arrival = {k: v for k, v in plat[0][1].detail.items() if k.startswith("arrival_to_write")} if plat else {}
     finally:
+        pages.close()
         for p in reversed(procs):
             stop(p)
     inactive_states = 0
@@ -187,6 +205,28 @@ def floor_run(cfg: RigConfig, rate: float, seconds: float) -> list[float]:
         return list(lat)
 
 
+def _open_pages(bus: Bus, pages: contextlib.ExitStack) -> None:
+    """Open the driver view and the operator view in headless Chromium, drawing."""
+    from tests.viewer.browser import available, chromium
+
+    if why := available():
+        raise RuntimeError(f"--viewer needs headless Chromium: {why}")
+
+    def urls() -> dict[str, Any] | None:
+        res = bus.query("status", service="viewer", instance="main").replies
+        return dict(res[0][1].detail) if res else None
+
+    if not wait_for(lambda: urls() is not None, 60):
+        raise RuntimeError("the viewer did not start")
+    detail = urls()
+    assert detail is not None
+    browser: Any = pages.enter_context(chromium(1280, 720))
+    browser.get(detail["driver_url"])
+    if not wait_for(lambda: browser.execute_script("return window.drivesim.lastDrawn") >= 0, 60):
+        raise RuntimeError("the driver view drew nothing")
+    browser.execute_script(f"window.open('{detail['operator_url']}')")
+
+
 def _sample_state() -> VehicleState:
     return VehicleState(
         frame=123456, gear=3, gear_selector=GearSelector.DRIVE, lane=0, lap=1, on_road=True, held=False,
@@ -195,60 +235,64 @@ def _sample_state() -> VehicleState:
     )  # fmt: skip
 
 
+def _add_rows(res: dict[str, Any], label: str, floor_p50: float, rows: list[list[object]],
+              stage_rows: list[list[object]], arrival_rows: list[list[object]]) -> None:  # fmt: skip
+    lat = res["latency_us"]
+    c50, c99, cmax = summary(lat)
+    arr = res["arrival_to_write"]
+    arrival_rows.append(
+        [label, int(arr.get("arrival_to_write_samples", 0)),
+         *(arr.get(f"arrival_to_write_{q}_us", float("nan")) for q in ("p50", "p99", "max"))]
+    )  # fmt: skip
+    stages = res["stages"]
+    stage_rows.append([label, *(f"{summary(stages[s])[0]:.0f} / {summary(stages[s])[1]:.0f}" for s in STAGES)])
+    frames, missed = res["frames"], res["physics_gaps"]
+    rows.append(
+        [
+            f"chain at {label}",
+            len(lat),
+            c50,
+            c99,
+            cmax,
+            f"{missed} ({100 * missed / max(1, frames):.2f} %)",
+            f"{res['not_written']} (seat not active in {res['inactive_states']} states)",
+            f"{c50 / floor_p50:.2f}×" if floor_p50 == floor_p50 and floor_p50 > 0 else "-",
+        ]
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="seconds per run (default 60)")
     parser.add_argument("--rates", default="90,1000", help="physics rates, Hz (default 90,1000)")
+    parser.add_argument(
+        "--viewer",
+        action="store_true",
+        help="also run the chain with the viewer service running (no page open), then with both of its "
+        "pages open in headless Chromium: what the viewer costs the chain",
+    )
     opts = parser.parse_args()
+    modes = list(VIEWER_MODES) if opts.viewer else ["none"]
     print(f"# frame chain benchmark on {machine()}")
-    rows = []
-    stage_rows = []
-    arrival_rows = []
+    rows: list[list[object]] = []
+    stage_rows: list[list[object]] = []
+    arrival_rows: list[list[object]] = []
     with private_rig() as (cfg, args):
         for rate in (float(r) for r in opts.rates.split(",")):
             floor = floor_run(cfg, rate, min(opts.seconds, 30.0))
             f50, f99, fmax = summary(floor)
             rows.append([f"floor: 2-hop relay at {rate:g} Hz", len(floor), f50, f99, fmax, "-", "-", "-"])
-            res = chain_run(cfg, args, rate, opts.seconds)
-            lat = res["latency_us"]
-            assert isinstance(lat, list)
-            c50, c99, cmax = summary(lat)
-            arr = res["arrival_to_write"]
-            assert isinstance(arr, dict)
-            arrival_rows.append(
-                [f"{rate:g} Hz", int(arr.get("arrival_to_write_samples", 0)),
-                 *(arr.get(f"arrival_to_write_{q}_us", float("nan")) for q in ("p50", "p99", "max"))]
-            )  # fmt: skip
-            stages = res["stages"]
-            assert isinstance(stages, dict)
-            stage_rows.append(
-                [f"{rate:g} Hz", *(f"{summary(stages[s])[0]:.0f} / {summary(stages[s])[1]:.0f}" for s in STAGES)]
-            )
-            frames = res["frames"]
-            assert isinstance(frames, int)
-            missed = res["physics_gaps"]
-            assert isinstance(missed, int)
-            rows.append(
-                [
-                    f"chain at {rate:g} Hz",
-                    len(lat),
-                    c50,
-                    c99,
-                    cmax,
-                    f"{missed} ({100 * missed / max(1, frames):.2f} %)",
-                    f"{res['not_written']} (seat not active in {res['inactive_states']} states)",
-                    f"{c50 / f50:.2f}×" if f50 == f50 and f50 > 0 else "-",
-                ]
-            )
+            for mode in modes:
+                res = chain_run(cfg, args, rate, opts.seconds, mode)
+                label = f"{rate:g} Hz" + (f", {VIEWER_MODES[mode]}" if opts.viewer else "")
+                _add_rows(res, label, f50, rows, stage_rows, arrival_rows)
     print_table(
         "Platform: command arrival in the process → bytes written on the serial line (µs)",
-        ["rate", "commands", "p50", "p99", "max"],
+        ["run", "commands", "p50", "p99", "max"],
         arrival_rows,
     )
     print_table(
-        "Where the time goes (p50 / p99 µs per stage, stamps taken by each process)",
-        ["rate", *STAGES],
-        stage_rows,
+        "Where the time goes (p50 / p99 µs per stage, stamps taken by each process)", ["run", *STAGES], stage_rows
     )
     print_table(
         "Frame start in physics → bytes written on the serial line (µs)",
