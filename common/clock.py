@@ -7,10 +7,30 @@ can drive the same code with a :class:`ManualClock`.
 
 from __future__ import annotations
 
+import ctypes
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
+
+_PR_SET_TIMERSLACK = 29
+
+
+def tighten_timer_slack() -> bool:
+    """Ask Linux for 1 ns of timer slack for this thread and every thread it starts afterwards.
+
+    The default 50 µs slack lets the kernel fire each timed wait up to 50 µs late, to batch
+    wake-ups: measured here, a 1 ms wait overshot by 100 µs at the median with it, 48 µs without.
+    A frame loop and a write waiting for its slot pay that on every frame. Call it before
+    opening the bus so Zenoh's threads inherit it. False where it is unavailable (not Linux).
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        return int(ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 class Clock(Protocol):

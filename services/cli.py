@@ -160,10 +160,11 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from drivesim.common.bus import Bus
-    from drivesim.common.clock import SystemClock
+    from drivesim.common.clock import SystemClock, tighten_timer_slack
     from drivesim.common.runtime import build_core, run_core
     from drivesim.services.registry import load_core_class
 
+    tighten_timer_slack()  # before any thread starts, so all of them inherit it
     cfg = load_config(args)
     core_cls = load_core_class(args.service)
     overrides = {}

@@ -46,3 +46,31 @@ def test_frames_are_never_run_early_and_indices_only_grow(rate: float, stalls: l
         assert tick.index > last
         last = tick.index
         clock.advance(stall)
+
+
+def test_timer_slack_is_tightened_for_the_thread_and_the_threads_it_starts() -> None:
+    import ctypes
+    import threading
+
+    from drivesim.common.clock import tighten_timer_slack
+
+    pr_get_timerslack = 30
+    libc = ctypes.CDLL(None, use_errno=True)
+    seen: list[int] = []
+
+    def child() -> None:
+        seen.append(libc.prctl(pr_get_timerslack, 0, 0, 0, 0))
+
+    result: list[int] = []
+
+    def run() -> None:  # on a thread of its own, so the test process's main thread keeps its slack
+        assert tighten_timer_slack()
+        result.append(libc.prctl(pr_get_timerslack, 0, 0, 0, 0))
+        t = threading.Thread(target=child)
+        t.start()
+        t.join()
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join()
+    assert result == [1] and seen == [1]
