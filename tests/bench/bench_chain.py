@@ -205,6 +205,25 @@ def floor_run(cfg: RigConfig, rate: float, seconds: float) -> list[float]:
         return list(lat)
 
 
+def idle_cost(rate: float, samples: int = 400) -> tuple[float, float]:
+    """Median µs to decode one vehicle state back to back, and after sleeping one frame period.
+
+    The chain does its Python work once per frame, after an idle wait; on a VM that work runs
+    several times slower than the same work back to back (cold caches, a vCPU woken from halt).
+    The relay floor does almost no work, so this is what separates the two on a given machine.
+    """
+    payload = encode(_sample_state())
+    warm: list[float] = []
+    idle: list[float] = []
+    for i in range(2 * samples):
+        if i % 2:
+            time.sleep(1.0 / rate)
+        t0 = time.perf_counter_ns()
+        decode(VehicleState, payload)
+        (idle if i % 2 else warm).append((time.perf_counter_ns() - t0) / 1e3)
+    return summary(warm)[0], summary(idle)[0]
+
+
 def _open_pages(bus: Bus, pages: contextlib.ExitStack) -> None:
     """Open the driver view and the operator view in headless Chromium, drawing."""
     from tests.viewer.browser import available, chromium
@@ -277,8 +296,11 @@ def main() -> None:
     rows: list[list[object]] = []
     stage_rows: list[list[object]] = []
     arrival_rows: list[list[object]] = []
+    idle_rows: list[list[object]] = []
     with private_rig() as (cfg, args):
         for rate in (float(r) for r in opts.rates.split(",")):
+            warm, idle = idle_cost(rate)
+            idle_rows.append([f"{rate:g} Hz", warm, idle, f"{idle / warm:.1f}×"])
             floor = floor_run(cfg, rate, min(opts.seconds, 30.0))
             f50, f99, fmax = summary(floor)
             rows.append([f"floor: 2-hop relay at {rate:g} Hz", len(floor), f50, f99, fmax, "-", "-", "-"])
@@ -286,6 +308,11 @@ def main() -> None:
                 res = chain_run(cfg, args, rate, opts.seconds, mode)
                 label = f"{rate:g} Hz" + (f", {VIEWER_MODES[mode]}" if opts.viewer else "")
                 _add_rows(res, label, f50, rows, stage_rows, arrival_rows)
+    print_table(
+        "This machine: decoding one vehicle state, back to back and after sleeping one frame period (µs, p50)",
+        ["rate", "back to back", "after one period idle", "slower by"],
+        idle_rows,
+    )
     print_table(
         "Platform: command arrival in the process → bytes written on the serial line (µs)",
         ["run", "commands", "p50", "p99", "max"],
