@@ -22,8 +22,8 @@ Modes and transitions (every one recorded with a :class:`Reason`)::
 
 SILENT, ARMING and PARKED send no target frames (only read-back polls and the version query); the
 firmware holds whatever it had. SOFT_START starts from the measured position and closes in on the
-command stream at ≤ 3°/s. FAULT and ESTOP stop in a controlled way (the limiter's pipeline flushes
-to a hold), then go quiet. Faults and estop latch: reset, then arm again, and soft start again.
+command stream at ≤ 3°/s. FAULT and ESTOP stop in a controlled way (the limiter brakes to rest
+where its braking path ends, jerk-limited, and holds), then go quiet. Faults and estop latch: reset, then arm again, and soft start again.
 """
 
 from __future__ import annotations

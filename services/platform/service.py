@@ -61,7 +61,6 @@ DEFAULT_PORT = "/tmp/drivesim-smc3"  # where the embedded default's emulator lin
 STOP_PARK_BUDGET_NS = 900_000_000
 MAX_BACKLOG = 4  # unwritten frames of the followed instance before the newest jumps the queue
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
-_MODE = {m.value: PlatformMode(m.value) for m in Mode}
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
 
 
@@ -447,7 +446,7 @@ class PlatformService(Core):
             self._lag_reported = self.active
 
     def _mode(self) -> PlatformMode:
-        return _MODE[self.core.mode.value] if self.core else PlatformMode.SILENT
+        return self.core.mode if self.core else PlatformMode.SILENT
 
     # -- messages --------------------------------------------------------------------------------
 
@@ -463,9 +462,7 @@ class PlatformService(Core):
             out.append(
                 (
                     "events",
-                    PlatformEvent(
-                        from_mode=_MODE[t.old.value], to_mode=_MODE[t.new.value], reason=t.reason.value, detail=t.detail
-                    ),
+                    PlatformEvent(from_mode=t.old, to_mode=t.new, reason=t.reason.value, detail=t.detail),
                 )
             )
             log.info("mode %s -> %s (%s) %s", t.old.value, t.new.value, t.reason.value, t.detail)
@@ -477,7 +474,7 @@ class PlatformService(Core):
         feedback = tuple(round(v) if v is not None else -1 for v in s.motor_feedback)
         return PlatformStateMsg(
             frame=command.seq if command is not None else self._latest_physics_frame,
-            mode=_MODE[s.mode.value],
+            mode=s.mode,
             commanded=_pose_msg(s.commanded_pose),
             limited=_pose_msg(s.limited_pose),
             delivered=_pose_msg(s.delivered_pose),
