@@ -23,7 +23,8 @@ Modes and transitions (every one recorded with a :class:`Reason`)::
 SILENT, ARMING and PARKED send no target frames (only read-back polls and the version query); the
 firmware holds whatever it had. SOFT_START starts from the measured position and closes in on the
 command stream at ≤ 3°/s. FAULT and ESTOP stop in a controlled way (the limiter brakes to rest
-where its braking path ends, jerk-limited, and holds), then go quiet. Faults and estop latch: reset, then arm again, and soft start again.
+where its braking path ends, jerk-limited, and holds), then go quiet. Faults and estop latch:
+reset, then arm again, and soft start again.
 """
 
 from __future__ import annotations
@@ -313,7 +314,7 @@ class PlatformCore:
         self._feedback = [_MotorFeedback(), _MotorFeedback(), _MotorFeedback()]
         self._next_poll_ns = now_ns
         self._next_version_ns = now_ns
-        self._target_hold = self.limiter.stage1
+        self._target_hold = self.limiter.rest_pose
         self._soft_prev_target: Pose | None = None
         self._soft_target_velocity = [0.0, 0.0, 0.0]
 
@@ -466,7 +467,7 @@ class PlatformCore:
         """Controlled stop: freeze the limiter's target; frames continue until the output settles."""
         if self.mode in MOVING_MODES and self.link_ok:
             self._emitting = True
-        self._target_hold = self.limiter.stage1
+        self._target_hold = self.limiter.rest_pose
 
     def _arm_refusal(self, now_ns: int) -> Refusal | None:
         mode = self.mode
@@ -516,7 +517,7 @@ class PlatformCore:
 
     def _start_park(self, now_ns: int, *, fast: bool, reason: Reason) -> None:
         if self.mode is Mode.ACTIVE:
-            self.ramp.reset(self.limiter.stage1)  # from rest where the limiter is heading
+            self.ramp.reset(self.limiter.rest_pose)  # from rest where the limiter is heading
         self._park_fast = fast
         self._transition(now_ns, Mode.PARKING, reason)
 
@@ -540,7 +541,7 @@ class PlatformCore:
             if self.ramp.distance(target) < cfg.soft_start_done_deg * deg:
                 self._transition(now_ns, Mode.ACTIVE, Reason.SOFT_START_DONE)
         elif mode is Mode.ACTIVE:
-            ref = self._target if self._target is not None else self.limiter.stage1
+            ref = self._target if self._target is not None else self.limiter.rest_pose
         elif mode is Mode.PARKING:
             if self._park_fast:
                 rate, accel = cfg.watchdog_park_rate_deg_s, cfg.watchdog_park_accel_deg_s2

@@ -432,7 +432,7 @@ class MotionLimiter:
         self.output = start
 
     @property
-    def stage1(self) -> Pose:
+    def rest_pose(self) -> Pose:
         """Where the output comes to rest if it brakes now (a hold here stops without overshoot)."""
         s = self._stop
         return Pose(s[0], s[1], s[2])

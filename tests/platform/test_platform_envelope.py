@@ -326,7 +326,7 @@ def test_a_hold_at_stage1_is_a_controlled_stop_with_no_overshoot():
     for _ in range(12):
         lim.step(Pose(1.0, -1.0, 1.0))  # accelerating hard
     assert not lim.stationary
-    hold = lim.stage1
+    hold = lim.rest_pose
     previous = lim.output
     for _ in range(100):
         pose = lim.step(hold)
