@@ -34,7 +34,6 @@ import zenoh
 from drivesim.common.bus import Bus, publisher_qos, zenoh_config
 from drivesim.common.config import RigConfig
 from drivesim.common.messages import (
-    ControlRequest,
     GearSelector,
     PlatformCommand,
     PlatformMode,
@@ -49,6 +48,7 @@ from tests.bench.bench_physics import CONTROLS
 from tests.bench.common import machine, print_table, private_rig, spawn, stop, summary, wait_for
 from tests.bench.metronome import FLOAT_FIELDS
 from tests.conftest import child_env
+from tests.support.arming import arm_until_active
 
 STAGES = ("physics step + publish", "hop to cueing + cueing step", "hop to platform + write")
 
@@ -85,21 +85,7 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float, view
             if viewer == "pages":
                 _open_pages(bus, pages)  # before arming: Chromium's start alone can stall the chain
 
-            def arm() -> bool:
-                ctl.put(CONTROLS)
-                res = bus.query("control", ControlRequest(op="arm"), service="platform", instance="main")
-                return bool(res.replies) and res.replies[0][1].ok
-
-            if not wait_for(arm, 20):
-                raise RuntimeError("the platform would not arm")
-
-            def active() -> bool:
-                ctl.put(CONTROLS)
-                items = ps.drain()
-                return bool(items) and items[-1].msg.mode is PlatformMode.ACTIVE
-
-            if not wait_for(active, 20):
-                raise RuntimeError("the platform did not become active")
+            arm_until_active(bus, 40.0, tick=lambda: ctl.put(CONTROLS))
             # Measure with raw subscriptions, decoded after the run: the instrument must not
             # spend the chain's two cores decoding every frame three times while it runs.
             for sub in (vs, cs, ps):

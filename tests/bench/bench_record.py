@@ -18,9 +18,10 @@ import time
 from pathlib import Path
 
 from drivesim.common.bus import Bus
-from drivesim.common.messages import ControlRequest, PlatformMode
+from drivesim.common.messages import ControlRequest
 from drivesim.services.recorder.summary import summarize
 from tests.bench.common import machine, print_table, private_rig, spawn, stop, wait_for
+from tests.support.arming import arm_until_active
 
 
 def main() -> None:
@@ -46,14 +47,7 @@ def main() -> None:
                 names = {"recorder", "emulator", "platform", "cueing", "input", "physics"}
                 if not wait_for(lambda: names <= {s for s, _ in bus.alive(0.5)}, 60):
                     raise RuntimeError("the stack did not come up")
-
-                def armed() -> bool:
-                    r = bus.query("control", ControlRequest(op="arm"), service="platform")
-                    return bool(r.replies) and r.replies[0][1].ok
-
-                wait_for(armed, 20)
-                state = bus.subscriber("platform_state", "latest")
-                wait_for(lambda: (s := state.latest()) is not None and s.msg.mode is PlatformMode.ACTIVE, 20)
+                arm_until_active(bus, 40.0)
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < opts.seconds:
                     time.sleep(1.0)

@@ -21,9 +21,10 @@ from pathlib import Path
 from typing import Any
 
 from drivesim.common.bus import Bus
-from drivesim.common.messages import ControlRequest, PlatformMode
+from drivesim.common.messages import ControlRequest
 from drivesim.common.runtime import wait_until
 from tests.bench.common import machine, print_table, private_rig, spawn, stop
+from tests.support.arming import arm_until_active
 from tests.viewer.browser import available, chromium
 
 
@@ -51,28 +52,6 @@ def _cpu(bus: Bus, seconds: float) -> float:
     return sum(samples[2:]) / max(1, len(samples[2:]))
 
 
-def _arm(bus: Bus) -> None:
-    def active() -> bool:
-        st = bus.subscriber("platform_state", "latest")
-        try:
-            if not wait_until(lambda: st.latest() is not None, 5.0):
-                return False
-            item = st.latest()
-            assert item is not None
-            mode = item.msg.mode
-        finally:
-            st.close()
-        if mode is PlatformMode.ACTIVE:
-            return True
-        if mode in (PlatformMode.FAULT, PlatformMode.ESTOP) or item.msg.faults:
-            _control(bus, "platform", "reset")
-        _control(bus, "platform", "arm")
-        return False
-
-    if not wait_until(active, 90.0, interval_s=1.5):
-        raise RuntimeError("the platform did not arm")
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=30.0, help="measuring time per phase (default 30)")
@@ -96,12 +75,12 @@ def main() -> int:
                 if not wait_until(lambda: _status(bus, "viewer") is not None, 60.0):
                     raise RuntimeError("the viewer did not start")
                 urls = _status(bus, "viewer").detail
-                _arm(bus)
+                arm_until_active(bus, 90.0, reset_latched=True)
                 idle_cpu = _cpu(bus, args.seconds / 2)
                 with chromium(1280, 720) as browser:
                     browser.get(urls["driver_url"])  # type: ignore[attr-defined]
                     wait_until(lambda: browser.execute_script("return window.drivesim.lastDrawn") >= 0, 60.0)  # type: ignore[attr-defined]
-                    _arm(bus)
+                    arm_until_active(bus, 90.0, reset_latched=True)
                     _control(bus, "viewer", "skew", reset=True)
                     driver_cpu = _cpu(bus, args.seconds)
                     reply = _control(bus, "viewer", "skew", samples=True)

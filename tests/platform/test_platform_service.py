@@ -17,6 +17,7 @@ from drivesim.common.bus import Bus
 from drivesim.common.messages import ControlReply, ControlRequest, PlatformCommand, PlatformMode, Pose
 from drivesim.common.runtime import wait_until
 from tests.conftest import Rig
+from tests.support.arming import arm_until_active
 
 pytestmark = pytest.mark.slow
 
@@ -88,16 +89,7 @@ def wait_mode(bus: Bus, mode: PlatformMode, timeout_s: float) -> bool:
 def arm_and_wait_active(bus: Bus) -> None:
     state = bus.subscriber("platform_state", "latest")
     assert wait_until(lambda: (s := state.latest()) is not None and s.msg.link_ok, 20.0), "no link"
-    # Right after the port opens the firmware version and feedback are not in yet: arm refuses
-    # with a reason until they are.
-    replies: list[ControlReply] = []
-
-    def armed() -> bool:
-        replies.append(control(bus, "platform", "arm"))
-        return replies[-1].ok
-
-    assert wait_until(armed, 5.0), replies[-1].error
-    assert wait_mode(bus, PlatformMode.ACTIVE, 15.0)
+    arm_until_active(bus, 20.0)
 
 
 def emulator_targets(bus: Bus) -> int:
