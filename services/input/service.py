@@ -241,6 +241,8 @@ class InputService(Core):
             if controls.fault:
                 self.counters.add("faults")
                 self.last_error = controls.fault
+            elif self.last_error == self._fault:
+                self.last_error = ""  # cleared: status must not keep showing a fault that is gone
             self._fault = controls.fault
         self._last = controls
         out: list[tuple[str, Message]] = [("controls", controls)]

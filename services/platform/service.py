@@ -50,7 +50,7 @@ from drivesim.common.messages import PlatformState as PlatformStateMsg
 from drivesim.common.messages import Pose as PoseMsg
 from drivesim.common.runtime import ControlError, Core, Inbox, Input, Output
 from drivesim.services.platform import smc3
-from drivesim.services.platform.core import CoreConfig, Mode, PlatformCore, PlatformState
+from drivesim.services.platform.core import CoreConfig, Mode, PlatformCore, PlatformState, Refusal
 from drivesim.services.platform.envelope import EnvelopeConfigError, EnvelopeLimits, PoseCommand
 from drivesim.services.platform.kinematics import KinematicsConfig, KinematicsConfigError, Pose
 from drivesim.services.platform.serial_link import BAUDRATE, SerialLink
@@ -62,6 +62,21 @@ STOP_PARK_BUDGET_NS = 900_000_000
 MAX_BACKLOG = 4  # unwritten frames of the followed instance before the newest jumps the queue
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
+# What an operator reads after "arm refused: ...": the cause and what to do.
+REFUSAL_HELP = {
+    Refusal.FAULT_LATCHED: "a fault or e-stop is latched; 'drivesim platform reset', then arm",
+    Refusal.ALREADY_ARMED: "already arming or moving",
+    Refusal.NOT_ARMED: "the seat is not armed",
+    Refusal.PARKING: "the seat is parking; arm again once it is parked",
+    Refusal.LINK_DOWN: "the serial port to the SMC3 controller is not open: check serial_port, the cable and "
+    "the controller's power, or run the emulator where there is no controller",
+    Refusal.NO_FEEDBACK: "no motor read-back from the controller yet; wait a moment, or check the cable",
+    Refusal.FIRMWARE_UNKNOWN: "the controller has not answered the firmware version query yet",
+    Refusal.OUTSIDE_ENVELOPE: "the measured seat position is outside the safety envelope; move it by hand "
+    "or check the calibration",
+    Refusal.MOVING: "the seat is still stopping; reset once it is still",
+    Refusal.NOTHING_TO_RESET: "no fault or e-stop to reset",
+}
 
 
 @dataclass
@@ -409,8 +424,8 @@ class PlatformService(Core):
 
     def _check_failover(self, now_ns: int) -> None:
         src = self.sources.get(self.active)
-        if src is None or src.frame < 0:
-            return
+        if src is None or src.frame < 0 or self.core is None or self.core.mode not in _FOLLOWING:
+            return  # a still seat misses nothing (at start the first states come before commands)
         missed = self._latest_physics_frame - src.frame
         if missed < self.p.failover_missed_frames:
             if self._lag_reported == self.active:
@@ -499,7 +514,7 @@ class PlatformService(Core):
         if op in ("arm", "disarm", "reset"):
             refusal = getattr(core, op)(now_ns)
             if refusal is not None:
-                raise ControlError(f"{op} refused: {refusal.value}")
+                raise ControlError(f"{op} refused: {refusal.value} ({REFUSAL_HELP[refusal]})")
             return {"mode": core.mode.value}
         if op == "estop":
             core.estop(now_ns)

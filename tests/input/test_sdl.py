@@ -144,6 +144,7 @@ def test_unplugged_wheel_gives_neutral_controls_and_reconnects(wheel: VirtualWhe
         wheel.set_axes({1: -32768})
         c = controls(core, 3 * MS)  # the device-added event brings it back at once
         assert c.fault == "" and c.throttle == 1.0
+        assert core.last_error == ""  # status no longer shows the fault once it is gone
         assert core.status_detail()["connects"] == 2
     finally:
         core.stop(0)

@@ -310,3 +310,10 @@ class CoreMachine(RuleBasedStateMachine):
 
 CoreMachine.TestCase.settings = settings(max_examples=60, stateful_step_count=30, deadline=None)
 test_core_state_machine = CoreMachine.TestCase
+
+
+def test_every_refusal_tells_the_operator_what_to_do() -> None:
+    from drivesim.services.platform.service import REFUSAL_HELP
+
+    assert set(REFUSAL_HELP) == set(Refusal)
+    assert all(len(text) > 10 for text in REFUSAL_HELP.values())
