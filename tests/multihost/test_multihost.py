@@ -149,6 +149,7 @@ def test_link_cut_parks_on_the_box_and_needs_rearm(multirig: MultiRig) -> None:
 
 
 @TIMING_ACCEPTANCE
+@pytest.mark.timeout(DEGRADED_S + 240)  # the run itself plus bringing both hosts up
 def test_delayed_lossy_link_gives_no_false_park(multirig: MultiRig) -> None:
     """10 ms ± 5 ms each way, 2 % of chunks held for a retransmission; DRIVESIM_DEGRADED_S long
     (60 s in the suite; docs/performance.md has the 5-minute figure)."""
