@@ -1,6 +1,6 @@
 """The whole frame chain, measured: physics → cueing → platform → bytes on the serial line.
 
-    python -m tests.bench.bench_chain [--seconds 60] [--rates 90,1000] [--viewer]
+    python -m tests.bench.bench_chain [--seconds 60] [--rates 90,1000] [--viewer [MODES]]
 
 Physics, cueing and the platform run as separate processes (the platform on the SMC3
 emulator's pseudo-terminal, through pyserial), joined by a real router. For each physics frame
@@ -10,8 +10,8 @@ when physics started the frame (all on one host, so the two clocks are the same 
 The floor, in the same run: a raw two-hop Zenoh relay (this process → relay process → this
 process) with the chain's payload sizes, the same QoS and the same rate, doing no work.
 
-``--viewer`` runs the chain twice more per rate: with the viewer service running and no page
-open (what the embedded default does when nobody looks), and with its driver and operator pages
+``--viewer`` runs the chain again per rate with the viewer service running and no page open
+(what the embedded default does when nobody looks), and with its driver and operator pages
 open in headless Chromium on the same two cores (software WebGL: the worst case, not a rig's).
 """
 
@@ -272,12 +272,18 @@ def main() -> None:
     parser.add_argument("--rates", default="90,1000", help="physics rates, Hz (default 90,1000)")
     parser.add_argument(
         "--viewer",
-        action="store_true",
-        help="also run the chain with the viewer service running (no page open), then with both of its "
-        "pages open in headless Chromium: what the viewer costs the chain",
+        nargs="?",
+        const="none,service,pages",
+        default="",
+        metavar="MODES",
+        help="run the chain once per mode, in order: none (no viewer), service (viewer running, no page "
+        "open), pages (its driver and operator pages open in headless Chromium); default when given "
+        "alone: none,service,pages. Repeat modes (none,service,none,service) to see the run-to-run spread",
     )
     opts = parser.parse_args()
-    modes = list(VIEWER_MODES) if opts.viewer else ["none"]
+    modes = opts.viewer.split(",") if opts.viewer else ["none"]
+    if unknown := set(modes) - set(VIEWER_MODES):
+        parser.error(f"unknown viewer mode(s) {', '.join(sorted(unknown))}; choose from {', '.join(VIEWER_MODES)}")
     print(f"# frame chain benchmark on {machine()}")
     rows: list[list[object]] = []
     stage_rows: list[list[object]] = []
