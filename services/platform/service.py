@@ -197,12 +197,9 @@ class PlatformService(Core):
         }
 
     def outputs(self) -> dict[str, Output]:
-        # Both are recorded and must not be dropped, but this loop runs the watchdog: their puts
-        # (which wait while a link or a slow subscriber is congested) go out from threads of their own.
-        return {
-            "state": Output("platform_state", own_thread=True),
-            "events": Output("platform_events", own_thread=True),
-        }
+        # The state is recorded and must not be dropped, but this loop runs the watchdog: its
+        # puts (which block on a congested link) go out from a thread of their own.
+        return {"state": Output("platform_state", own_thread=True), "events": Output("platform_events")}
 
     # -- lifecycle ---------------------------------------------------------------------------
 
