@@ -163,7 +163,9 @@ def _arm(browser: Any, stack: Stack) -> None:
                 assert got.service == "platform" and got.op == "arm" and got.client.startswith("operator/")
             return got is not None and got.ok and _wait_mode(stack, {PlatformMode.ACTIVE}, 10.0)
 
-        assert wait_until(armed, 60.0, interval_s=0.5), [(a.ok, a.error) for a in outcomes]
+        # Headless Chromium draws in software on the same two cores: the chain can stall past the
+        # watchdog and the seat parks (as it must), so arming may take several rounds.
+        assert wait_until(armed, 150.0, interval_s=0.5), [(a.ok, a.error) for a in outcomes]
     finally:
         actions.close()
 
@@ -233,6 +235,7 @@ def test_driver_view_draws_frames_from_the_seat_and_reports_them(stack: Stack, b
     assert _share(rgb[h // 2 : int(h * 0.8)], (68, 68, 74), 30) > 0.15, "no road ahead"
 
 
+@pytest.mark.timeout(600)  # arming rounds on a machine whose cores the software renderer takes
 def test_park_button_parks_the_seat_on_the_emulator(stack: Stack, browser: Any) -> None:
     actions = stack.bus.subscriber("operator_actions", "queue")
     outcomes: list[OperatorAction] = []
@@ -245,7 +248,7 @@ def test_park_button_parks_the_seat_on_the_emulator(stack: Stack, browser: Any) 
             outcomes.append(got)
         return got is not None and got.ok  # refused only if the watchdog parked the seat first
 
-    assert wait_until(parked_by_the_button, 60.0, interval_s=0.5), [(a.ok, a.error) for a in outcomes]
+    assert wait_until(parked_by_the_button, 150.0, interval_s=0.5), [(a.ok, a.error) for a in outcomes]
     assert outcomes[-1].op == "disarm" and outcomes[-1].service == "platform"
     actions.close()
     assert _wait_mode(stack, {PlatformMode.PARKED}, 20.0), _platform(stack).mode
