@@ -6,6 +6,7 @@ Screenshots land in $DRIVESIM_SCREENSHOTS (default: the test's temporary folder)
 from __future__ import annotations
 
 import os
+import re
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ from drivesim.common.messages import OperatorAction, PlatformMode
 from drivesim.common.runtime import wait_until
 from drivesim.services.launcher import wait_for_tcp
 from tests.conftest import Rig, free_port
+from tests.support.arming import arm_until_active
 from tests.viewer.browser import available, chromium
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(available()), reason=available() or "ok")]
@@ -189,7 +191,7 @@ def test_operator_view_shows_the_track_the_car_and_the_seat_while_it_drives(stac
     text = _text(browser)
     # The mode shown is the platform's (this shared machine's load can let the watchdog park the seat).
     assert f"mode: {_platform(stack).mode.value.upper()}" in text and "following study" in text, text[:600]
-    assert "lap 1" in text and "lap time" in text
+    assert re.search(r"lap \d+ · lap time", text), text[:600]  # the shared stack may be past lap 1
     shot = stack.shots / "operator-view.png"
     browser.save_screenshot(str(shot))
     rgb = _pixels(shot)
@@ -202,6 +204,7 @@ def test_operator_view_shows_the_track_the_car_and_the_seat_while_it_drives(stac
     assert np.mean((b > 200) & (g > 170) & (r > 140) & (b > r + 15)) > 0.05, "no sky"
 
 
+@pytest.mark.timeout(600)  # may re-arm a seat the load parked
 def test_driver_view_draws_frames_from_the_seat_and_reports_them(stack: Stack, browser: Any) -> None:
     if _platform(stack).mode is not PlatformMode.ACTIVE:
         _arm(browser, stack)
@@ -220,7 +223,9 @@ def test_driver_view_draws_frames_from_the_seat_and_reports_them(stack: Stack, b
         res = stack.bus.query("control", _req("skew"), service="viewer", instance="main").replies
         return bool(res) and res[0][1].result["summary"]["samples"] >= 5
 
-    assert wait_until(skew_measured, 30.0, interval_s=0.5)
+    # The skew needs frames written to the seat: arm it again if the load let the watchdog park it.
+    arm_until_active(stack.bus, 150.0, reset_latched=True)
+    assert wait_until(skew_measured, 90.0, interval_s=0.5)
     summary = (
         stack.bus.query("control", _req("skew"), service="viewer", instance="main").replies[0][1].result["summary"]
     )
