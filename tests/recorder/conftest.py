@@ -4,6 +4,7 @@ status, send control operations, and read files back with the official MCAP read
 from __future__ import annotations
 
 import collections
+import signal
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -63,6 +64,17 @@ def start_burst(rig: Rig, rate_hz: float, count: int) -> subprocess.Popen[bytes]
 def burst_sent(bus: Bus) -> int:
     st = status_of(bus, "burst")
     return int(st.detail["sent"]) if st else -1
+
+
+def kill_9_mid_burst(rig: Rig, bus: Bus, recorder: subprocess.Popen[bytes], rate_hz: int) -> int:
+    """Record a controls burst for over 4 s, kill -9 the recorder; the burst's sent count at the kill."""
+    start_burst(rig, rate_hz, 1_000_000)
+    assert wait_until(lambda: channel_received(bus, "input/controls") > 4 * rate_hz, 30.0)
+    recorder.send_signal(signal.SIGKILL)
+    sent_at_kill = burst_sent(bus)  # the publisher's counter, read right after the kill
+    recorder.wait(timeout=5)
+    assert sent_at_kill > 4 * rate_hz
+    return sent_at_kill
 
 
 def wait_recording(bus: Bus, timeout_s: float = 20.0) -> None:

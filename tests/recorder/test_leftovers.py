@@ -5,7 +5,6 @@ bad leftover without failing, and never takes the file a second live recorder is
 from __future__ import annotations
 
 import json
-import signal
 from pathlib import Path
 from typing import Any, cast
 
@@ -21,8 +20,8 @@ from ..conftest import Rig
 from .conftest import (
     BURST_KEYS,
     burst_sent,
-    channel_received,
     control,
+    kill_9_mid_burst,
     read_recording,
     start_burst,
     start_recorder,
@@ -52,12 +51,7 @@ def test_kill_9_then_the_next_recorder_recovers_the_leftover_at_start(rig: Rig, 
     killed = start_recorder(rig, out, "flush_interval_s=0.5")
     with rig.client() as bus:
         wait_recording(bus)
-        start_burst(rig, rate, 1_000_000)
-        assert wait_until(lambda: channel_received(bus, "input/controls") > 4 * rate, 30.0)
-        killed.send_signal(signal.SIGKILL)
-        sent_at_kill = burst_sent(bus)  # the publisher's counter, read right after the kill
-        killed.wait(timeout=5)
-        assert sent_at_kill > 4 * rate
+        sent_at_kill = kill_9_mid_burst(rig, bus, killed, rate)
         (part,) = out.glob("*.mcap.part")
         # Two more leftovers: not MCAP at all, and empty (nothing to recover).
         garbage = out / "19990101-000000_old_000.mcap.part"

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 from pathlib import Path
 
 import msgpack
@@ -21,6 +20,7 @@ from .conftest import (
     burst_sent,
     channel_received,
     control,
+    kill_9_mid_burst,
     read_recording,
     recording,
     run_tool,
@@ -183,12 +183,7 @@ def test_kill_9_mid_session_then_recover_keeps_all_but_the_last_second(rig: Rig,
     recorder = start_recorder(rig, out, "flush_interval_s=0.5")
     with rig.client() as bus:
         wait_recording(bus)
-        start_burst(rig, rate, 1_000_000)
-        assert wait_until(lambda: channel_received(bus, "input/controls") > 4 * rate, 30.0)
-        recorder.send_signal(signal.SIGKILL)
-        sent_at_kill = burst_sent(bus)  # the publisher's counter, read right after the kill
-        recorder.wait(timeout=5)
-    assert sent_at_kill > 4 * rate
+        sent_at_kill = kill_9_mid_burst(rig, bus, recorder, rate)
     parts = list(out.glob("*.mcap.part"))
     assert len(parts) == 1 and not list(out.glob("*.mcap"))
 
