@@ -350,7 +350,31 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
     if not isinstance(services, dict) or not all(isinstance(v, dict) for v in services.values()):
         raise fail("expected one table per service, e.g. [services.physics]", "services")
     cfg.services = services
+    if source not in ("<string>", "<built-in defaults>"):
+        _resolve_rig_relative_files(services, Path(source).resolve().parent)
     return cfg
+
+
+def _looks_like_file(value: str, base: Path) -> bool:
+    """A profile value names a file (not a shipped name) when it reads like one or is one."""
+    return value.endswith(".toml") or "/" in value or os.sep in value or (base / value).is_file()
+
+
+# Service parameters that name a file; a relative one is relative to the rig file, like certs.
+_RIG_RELATIVE_FILES: dict[str, tuple[str, ...]] = {"input": ("profile",)}
+
+
+def _resolve_rig_relative_files(services: dict[str, dict[str, Any]], base: Path) -> None:
+    """Make relative file parameters absolute against the rig file's folder (in place); absolute
+    paths and shipped names (e.g. profile = "g920") are kept as they are."""
+    for service, names in _RIG_RELATIVE_FILES.items():
+        table = services.get(service)
+        if not table:
+            continue
+        for name in names:
+            value = table.get(name)
+            if isinstance(value, str) and value and not Path(value).is_absolute() and _looks_like_file(value, base):
+                table[name] = str(base / value)
 
 
 def load_rig(path: str | os.PathLike[str] | None = None) -> RigConfig:
