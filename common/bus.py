@@ -183,7 +183,15 @@ class _Limiter:
 
 class Subscriber(Generic[M]):
     """A typed subscriber. ``latest`` mode keeps only the newest message (state, setpoints);
-    ``queue`` mode keeps every message in order (events, commands) up to ``maxlen``."""
+    ``queue`` mode keeps every message in order (events, commands) up to ``maxlen``.
+
+    ``pull``: samples wait in a Zenoh ring buffer (in Rust) and are decoded only when taken, so
+    nothing in this process's Python runs per arriving message — for inputs that arrive far
+    faster than they are read (a 30 Hz view of 1000 Hz state). The cost: ``recv_ns`` is the
+    time of the take, ``received`` and the rate count what was taken, a bad payload that a newer
+    one replaced before the take is never seen, and a queue past ``maxlen`` loses its oldest
+    uncounted. Needs ``on_message`` and ``waker`` unset (nothing runs on arrival).
+    """
 
     def __init__(
         self,
@@ -194,9 +202,12 @@ class Subscriber(Generic[M]):
         waker: Waker | None,
         maxlen: int,
         on_message: Callable[[Received[M]], None] | None,
+        pull: bool = False,
     ) -> None:
         if topic_.msg_type is None:
             raise ValueError(f"topic {topic_.name} carries no messages")
+        if pull and (on_message is not None or waker is not None):
+            raise ValueError("a pull subscriber runs nothing on arrival: no on_message, no waker")
         self.topic = topic_
         self.type: type[M] = topic_.msg_type
         self.key_expr = key_expr
@@ -213,29 +224,67 @@ class Subscriber(Generic[M]):
         self.last_error = ""
         self.rate = RateMeter()
         self._own = threading.Event()  # set when a message arrived since the last take
-        self._z = bus.session.declare_subscriber(key_expr, self._on_sample)
+        self.pull = pull
+        self._z: Any
+        if pull:
+            ring: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(
+                1 if mode == "latest" else maxlen
+            )
+            self._z = bus.session.declare_subscriber(key_expr, ring)
+        else:
+            self._z = bus.session.declare_subscriber(key_expr, self._on_sample)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        # Runs on a Zenoh callback thread: never raise, never block.
+    def _receive(self, sample: zenoh.Sample) -> Received[M] | None:
+        """Decode one sample; a bad payload is counted and logged, never raised."""
         key = str(sample.key_expr)
         try:
             if sample.kind != zenoh.SampleKind.PUT:
-                return
+                return None
             msg = decode(self.type, sample.payload.to_bytes(), key)
         except DecodeError as exc:
             self.rejected += 1
             self.last_error = str(exc)
             self._bus.note_bad_payload(key, exc)
-            return
+            return None
         except Exception as exc:  # a bug in decoding must not kill the subscription
             self.rejected += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
             self._bus.note_bad_payload(key, exc)
-            return
-        now = time.monotonic_ns()
+            return None
         ts = sample.timestamp
         publish_ns = ts.get_time_as_ntp64().as_nanos() if ts is not None else 0
-        item = Received(msg, key, now, publish_ns)
+        return Received(msg, key, time.monotonic_ns(), publish_ns)
+
+    def _pull(self) -> None:
+        """Take what waits in the ring (a pull subscriber) into the latest slot or the queue."""
+        while True:
+            try:
+                sample = self._z.try_recv()
+            except Exception:  # the subscription or session is closed
+                return
+            if sample is None:
+                return
+            self._store(self._receive(sample))
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a Zenoh callback thread: never raise, never block.
+        item = self._receive(sample)
+        if item is None:
+            return
+        self._store(item)
+        self._own.set()
+        if self._on_message is not None:
+            try:
+                self._on_message(item)
+            except Exception:
+                log.exception("on_message handler for %s failed", item.key)
+        if self._waker is not None:
+            self._waker.poke()
+
+    def _store(self, item: Received[M] | None) -> None:
+        if item is None:
+            return
+        now = item.recv_ns
         with self._lock:
             self.received += 1
             self.rate.mark(now)
@@ -245,22 +294,18 @@ class Subscriber(Generic[M]):
                 if len(self._queue) == self._queue.maxlen:
                     self.overflowed += 1
                 self._queue.append(item)
-        self._own.set()
-        if self._on_message is not None:
-            try:
-                self._on_message(item)
-            except Exception:
-                log.exception("on_message handler for %s failed", key)
-        if self._waker is not None:
-            self._waker.poke()
 
     def latest(self) -> Received[M] | None:
         """The newest message (latest mode), without consuming it."""
+        if self.pull:
+            self._pull()
         with self._lock:
             return self._latest
 
     def take_latest(self) -> Received[M] | None:
         """The newest message if one arrived since the last take, else None."""
+        if self.pull:
+            self._pull()
         with self._lock:
             item, self._latest = self._latest, None
         self._own.clear()
@@ -268,6 +313,8 @@ class Subscriber(Generic[M]):
 
     def drain(self) -> list[Received[M]]:
         """Every queued message, oldest first."""
+        if self.pull:
+            self._pull()
         with self._lock:
             items = list(self._queue)
             self._queue.clear()
@@ -276,7 +323,17 @@ class Subscriber(Generic[M]):
 
     def wait(self, timeout_s: float) -> bool:
         """Block until a message arrives (or one is waiting); False on timeout."""
-        return self._own.wait(timeout_s)
+        if not self.pull:
+            return self._own.wait(timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while True:  # nothing signals a pull subscriber's arrivals: look every millisecond
+            self._pull()
+            with self._lock:
+                if self._latest is not None or self._queue:
+                    return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.001)
 
     def wait_for(self, predicate: Callable[[M], bool], timeout_s: float) -> M | None:
         """Wait for a message satisfying ``predicate``; for tools and tests."""
@@ -500,11 +557,14 @@ class Bus:
         waker: Waker | None = None,
         maxlen: int = 10_000,
         on_message: Callable[[Received[Any]], None] | None = None,
+        pull: bool = False,
         **values: str,
     ) -> Subscriber[Any]:
-        """Subscribe to a topic; unset placeholders match every instance."""
+        """Subscribe to a topic; unset placeholders match every instance (``pull``: see
+        :class:`Subscriber`)."""
         t = topic(topic_name)
-        return self._track(Subscriber(self, t, t.pattern(self.rig, **values), mode, waker, maxlen, on_message))
+        sub = Subscriber(self, t, t.pattern(self.rig, **values), mode, waker, maxlen, on_message, pull)
+        return self._track(sub)
 
     def subscribe_raw(self, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> Any:
         """An untyped subscription (the recorder keeps unknown keys too)."""

@@ -61,13 +61,20 @@ class Input:
 
     ``latest``: only the newest message matters (state, setpoints); ``queue``: every message, in
     order (events, answers). ``trigger``: its arrival wakes the core at once (otherwise the core
-    runs on its own deadlines and reads the newest value when it does).
+    runs on its own deadlines and reads the newest value when it does). ``pull``: nothing in
+    this process runs when a message arrives; the shell fetches and decodes what waits each time
+    the core steps (for inputs far faster than the core reads them; see ``bus.Subscriber``).
     """
 
     topic: str
     mode: Literal["latest", "queue"] = "latest"
     trigger: bool = False
     values: dict[str, str] = field(default_factory=dict)
+    pull: bool = False
+
+    def __post_init__(self) -> None:
+        if self.pull and self.trigger:
+            raise ValueError(f"input {self.topic}: a pull input cannot trigger (nothing runs on arrival)")
 
 
 @dataclass(frozen=True)
@@ -262,7 +269,11 @@ class ServiceShell:
             # A trigger steps the core right in the subscriber's thread: one thread hand-off
             # less on the frame path than waking the loop (the loop keeps deadlines and controls).
             self._subs[name] = self.bus.subscriber(
-                spec.topic, spec.mode, on_message=self._on_trigger if spec.trigger else None, **spec.values
+                spec.topic,
+                spec.mode,
+                on_message=self._on_trigger if spec.trigger else None,
+                pull=spec.pull,
+                **spec.values,
             )
             self._has_triggers |= spec.trigger
         for name, out in self.core.outputs().items():

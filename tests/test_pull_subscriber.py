@@ -1,0 +1,66 @@
+"""Pull subscribers: samples wait in Zenoh's ring buffer and are decoded only when taken.
+
+The viewer reads 90–1000 Hz state at 30 Hz this way, so no frame wakes its Python. A real
+router and sessions; a callback subscriber on the same key tells when the samples have arrived.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from drivesim.common.messages import PlatformEvent, PlatformMode
+from drivesim.common.runtime import Input, wait_until
+from tests.conftest import Rig
+
+
+def event(n: int) -> PlatformEvent:
+    return PlatformEvent(from_mode=PlatformMode.SILENT, to_mode=PlatformMode.SILENT, reason="test", detail=str(n))
+
+
+def test_nothing_is_decoded_on_arrival_and_a_take_gets_the_newest(rig: Rig) -> None:
+    with rig.client() as bus:
+        witness = bus.subscriber("platform_events", "queue")
+        pulled = bus.subscriber("platform_events", "latest", pull=True)
+        pub = bus.publisher("platform_events")
+        for n in range(50):
+            pub.put(event(n))
+        assert wait_until(lambda: witness.received >= 50, 10.0), witness.received
+        assert pulled.received == 0 and pulled.rejected == 0  # nothing ran for the 50 arrivals
+        got = pulled.take_latest()
+        assert got is not None and got.msg.detail == "49"
+        assert pulled.received == 1
+        assert pulled.take_latest() is None  # taken: nothing new since
+        pub.put(event(50))
+        assert pulled.wait(10.0)
+        newest = pulled.latest()
+        assert newest is not None and newest.msg.detail == "50"
+
+
+def test_a_pull_queue_keeps_every_message_in_order(rig: Rig) -> None:
+    with rig.client() as bus:
+        witness = bus.subscriber("platform_events", "queue")
+        pulled = bus.subscriber("platform_events", "queue", pull=True, maxlen=64)
+        pub = bus.publisher("platform_events")
+        for n in range(30):
+            pub.put(event(n))
+        assert wait_until(lambda: witness.received >= 30, 10.0), witness.received
+        assert [item.msg.detail for item in pulled.drain()] == [str(n) for n in range(30)]
+        assert pulled.drain() == []
+
+
+def test_a_bad_payload_is_counted_when_taken_and_never_raised(rig: Rig) -> None:
+    with rig.client() as bus:
+        arrived: list[int] = []
+        bus.subscribe_raw(bus.key("platform_events"), lambda _s: arrived.append(1))
+        pulled = bus.subscriber("platform_events", "latest", pull=True)
+        bus.session.put(bus.key("platform_events"), b"\xc1 not msgpack")
+        assert wait_until(lambda: len(arrived) >= 1, 10.0)
+        assert pulled.take_latest() is None
+        assert pulled.rejected == 1 and pulled.last_error
+
+
+def test_pull_runs_nothing_on_arrival_so_it_cannot_trigger_or_call_back(rig: Rig) -> None:
+    with pytest.raises(ValueError, match="cannot trigger"):
+        Input("vehicle_state", trigger=True, pull=True)
+    with rig.client() as bus, pytest.raises(ValueError, match="no on_message"):
+        bus.subscriber("platform_events", "latest", pull=True, on_message=lambda _item: None)
