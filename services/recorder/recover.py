@@ -5,8 +5,10 @@ chunk whose data decompresses and passes its CRC is unpacked, and the first trun
 ends the scan. What was kept is written to a new file with the official writer, which rebuilds
 the indexes, statistics and summary. A ``drivesim.recovered`` metadata record says what happened.
 
-:func:`recover_leftover` is the same for a ``.part`` file found in a recorder's folder at start-up,
-taken only when no live writer holds its lock (see :func:`mcapfile.claim_part`).
+Neither touches a ``.part`` a live writer holds (its ``flock``, see :func:`mcapfile.claim_part`):
+:func:`recover` (``drivesim recover``) refuses it with :class:`LiveRecording`, and
+:func:`recover_leftover`, the same for a ``.part`` found in a recorder's folder at start-up, leaves
+it alone. Both hold the lock while they work.
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ UNRECOVERABLE_SUFFIX = ".unrecoverable"  # a leftover that could not be recovere
 
 class RecoverError(Exception):
     """The file cannot be recovered at all (not an MCAP file)."""
+
+
+class LiveRecording(RecoverError):
+    """A live writer holds the file's lock: it is being recorded, not cut off; left untouched."""
 
 
 @dataclass
@@ -141,9 +147,55 @@ class _Rebuilder:
             self.report.messages += 1
 
 
+def lock_holders(path: Path) -> list[int]:
+    """Pids holding an ``flock`` on ``path``'s file, from ``/proc/locks`` (best effort: [] if unknown)."""
+    try:
+        st = os.stat(path)
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return []
+    inode = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    pids = []
+    for line in lines:
+        # "1: FLOCK  ADVISORY  WRITE 1234 08:01:5678 0 EOF" (a blocked waiter has "->" after "1:")
+        fields = line.split()
+        if len(fields) >= 6 and fields[1] == "FLOCK" and fields[5] == inode and fields[4].isdigit():
+            pids.append(int(fields[4]))
+    return sorted(set(pids) - {0})
+
+
 def recover(source: Path, output: Path | None = None, progress: bool = False) -> RecoverReport:
-    """Write a valid MCAP holding every complete record of ``source``; returns what was kept."""
+    """Write a valid MCAP holding every complete record of ``source``; returns what was kept.
+
+    A ``.part`` that a live recorder holds (its ``flock``, see :func:`mcapfile.claim_part`) is
+    refused with :class:`LiveRecording`; otherwise the lock is held while recovering, so a recorder
+    starting meanwhile leaves the file to this recovery.
+    """
     source = Path(source)
+    fd, why = claim_part(source)
+    if fd is None:
+        if why == "live":
+            holders = lock_holders(source)
+            by = f" (pid {', '.join(map(str, holders))})" if holders else ""
+            raise LiveRecording(
+                f"{source} is being written by a live recorder{by}: it holds the file's lock. "
+                "Nothing was touched. Stop that recorder (it closes the file as NAME.mcap) or recover "
+                "only a .part whose recorder is gone."
+            )
+        if why == "empty":
+            raise RecoverError(f"{source} is empty: nothing to recover (a recorder may have just created it)")
+        if not source.exists():
+            raise RecoverError(f"{source}: no such file")
+        # Unlockable for another reason (e.g. a file system without flock): recover without the lock.
+    try:
+        return _recover(source, output, progress)
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+def _recover(source: Path, output: Path | None, progress: bool) -> RecoverReport:
+    """:func:`recover` for a caller that already holds the source's lock (or has none to take)."""
     output = Path(output) if output is not None else default_output(source)
     if output.resolve() == source.resolve():
         raise RecoverError("the output must be a different file from the damaged one")
@@ -268,7 +320,7 @@ def recover_leftover(source: Path) -> Leftover:
         return Leftover(source, why)
     try:
         try:
-            report = recover(source)
+            report = _recover(source, None, False)  # the lock is held through fd
         except RecoverError as exc:  # the file itself: not MCAP, no header
             kept, aside_error = _set_aside(source, UNRECOVERABLE_SUFFIX)
             return Leftover(
