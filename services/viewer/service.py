@@ -12,11 +12,12 @@
   service measures the visual–vestibular skew against the frame written to the seat's serial
   line (``status`` detail ``skew``; control op ``skew``).
 
-The viewer never sits on the frame path: its subscriptions are latest-value (queues only for
-events and the platform's write log), it publishes nothing on frame keys, it is stepped on its
-own schedule (no trigger inputs), and every bit of page work happens on its own threads. The
-only work on a Zenoh callback thread is handing the newest vehicle state to the driver server's
-loop, and only while a driver page is open.
+The viewer never sits on the frame path: it subscribes to the frame-rate keys (vehicle and
+platform state) only while a page is open, and then as pull subscriptions that wait in Zenoh's
+ring buffer until its own 30 Hz step takes them; it publishes nothing on frame keys, it has no
+trigger inputs, and every bit of page work happens on its own threads. The only work on a Zenoh
+callback thread is handing each vehicle state to the driver server's loop, and only while a
+driver page is open. With no page open, no frame wakes the viewer at all.
 
 Control operations: ``action`` (``name`` and its ``args``: the same path as the page's buttons),
 ``skew`` (``reset``: clear the samples), ``urls``.
@@ -32,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from drivesim.common.bus import Bus
+from drivesim.common.bus import Bus, Subscriber
 from drivesim.common.config import ConfigError, Params, param
 from drivesim.common.messages import (
     ExperimentState,
@@ -126,6 +127,10 @@ class ViewerService(Core):
         self._seq = 0
         self._cpu_mark: tuple[int, float] | None = None
         self.cpu_percent = 0.0
+        self._bus: Bus | None = None
+        self._frames: tuple[Subscriber[VehicleState], Subscriber[PlatformState]] | None = None
+        self._to_driver: Subscriber[VehicleState] | None = None
+        self._vehicle: VehicleState | None = None
 
     @property
     def p(self) -> ViewerParams:
@@ -133,9 +138,8 @@ class ViewerService(Core):
         return self.params
 
     def inputs(self) -> dict[str, Input]:
+        # The frame-rate keys are not here: _follow_pages subscribes to them while a page is open.
         return {
-            "state": Input("vehicle_state", mode="latest"),
-            "platform": Input("platform_state", mode="queue"),  # the write log for the skew; small
             "experiment": Input("experiment_state", mode="latest"),
             "physics_events": Input("physics_events", mode="queue"),
             "platform_events": Input("platform_events", mode="queue"),
@@ -147,9 +151,35 @@ class ViewerService(Core):
     def attach(self, bus: Bus) -> None:
         # The servers start here so a port already in use fails the start-up with its reason.
         self._start_servers()
-        driver = self.driver
-        assert driver is not None
-        bus.subscriber("vehicle_state", "latest", on_message=lambda item: driver.offer(item.msg))
+        self._bus = bus
+
+    def _follow_pages(self) -> None:
+        """Subscribe to the frame-rate keys while a page is open, and only then.
+
+        The operator view and the skew's write log pull the newest states at this core's own
+        rate; the driver view gets every vehicle state as it arrives (it draws the newest).
+        """
+        bus, driver, operator = self._bus, self.driver, self.operator
+        if bus is None or driver is None:
+            return
+        driver_open = driver.clients > 0
+        any_open = driver_open or (operator is not None and operator.clients > 0)
+        if any_open and self._frames is None:
+            self._frames = (
+                bus.subscriber("vehicle_state", "latest", pull=True),
+                bus.subscriber("platform_state", "queue", pull=True, maxlen=1024),  # the skew's write log
+            )
+        elif not any_open and self._frames is not None:
+            for sub in self._frames:
+                sub.close()
+            self._frames, self._vehicle, self._platform = None, None, None
+            for history in self._plot.values():
+                history.clear()  # a page opened later starts its plots afresh, not across a gap
+        if driver_open and self._to_driver is None:
+            self._to_driver = bus.subscriber("vehicle_state", "latest", on_message=lambda item: driver.offer(item.msg))
+        elif not driver_open and self._to_driver is not None:
+            self._to_driver.close()
+            self._to_driver = None
 
     def _start_servers(self) -> None:
         p = self.p
@@ -243,11 +273,17 @@ class ViewerService(Core):
         if now_ns < self._next_ns:
             return self.take_outputs()
         self._next_ns = max(self._next_ns + self._period_ns, now_ns - self._period_ns)
+        self._follow_pages()
         wall = self.clock.wall_ns() if self.clock is not None else 0
-        for item in inbox.queued("platform"):
-            st: PlatformState = item.msg
-            self.skew.add_write(st.command_frame, st.write_stamp_ns)
-            self._platform = st
+        if self._frames is not None:
+            vehicle_sub, platform_sub = self._frames
+            for item in platform_sub.drain():
+                st: PlatformState = item.msg
+                self.skew.add_write(st.command_frame, st.write_stamp_ns)
+                self._platform = st
+            got = vehicle_sub.take_latest()
+            if got is not None:
+                self._vehicle = got.msg
         if self.driver is not None:
             for rep in self.driver.take_reports():
                 self.skew.add_drawn(rep.frame, rep.drawn_ns)
@@ -261,8 +297,7 @@ class ViewerService(Core):
         for item in inbox.queued("platform_events"):
             pe: PlatformEvent = item.msg
             self._events.append(f"platform {pe.from_mode.value} → {pe.to_mode.value} ({pe.reason})")
-        got = inbox.latest("state")
-        vehicle: VehicleState | None = got.msg if got is not None else None
+        vehicle = self._vehicle
         exp = inbox.latest("experiment")
         experiment: ExperimentState | None = exp.msg if exp is not None else None
         if vehicle is not None:
@@ -346,6 +381,7 @@ class ViewerService(Core):
             "operator_snapshots_replaced": op.replaced if op else 0,
             "operator_errors": op.errors if op else 0,
             "driver_clients": dr.clients if dr else 0,
+            "frame_subscriptions": self._frames is not None,  # only while a page is open
             "driver_offered": dr.offered if dr else 0,
             "driver_pages": dr.client_stats() if dr else [],
             "skew": self.skew.summary(),
