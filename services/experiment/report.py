@@ -3,7 +3,9 @@ figure like the paper's Figure 6 ("Total score of SSQ for each participant and o
 
 The trend is the least-squares slope of the total score over the lap number (the paper reports
 +1.44 per trial for the mean of its six participants). Read from the session logs (the truth);
-when a lap was driven twice (``on_crash = "repeat"``) its last SSQ counts.
+when a lap was driven twice (``on_crash = "repeat"``) its last SSQ counts. A lap in which a crash
+happened (physics: ``barrier``, ``off_road``; or marked by the operator) is marked, in the table
+(✗ and a list of the crash laps with their causes) and in the figure (a red cross).
 """
 
 from __future__ import annotations
@@ -12,11 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivesim.services.experiment.results import LOG, find_sessions, read_log, summarise, write_atomic
+from drivesim.services.experiment.results import LOG, crash_cause, find_sessions, read_log, summarise, write_atomic
 
 STUDY_SLOPE = 1.44  # SSQ total per trial, Pak & Maoz
 FIGURE = "ssq_total_per_lap.png"
 SUMMARY = "report.md"
+CRASH_MARK = "✗"
 
 
 @dataclass
@@ -29,6 +32,7 @@ class Series:
     baseline: float | None = None
     post: float | None = None
     status: str = ""
+    crashes: dict[int, list[str]] = field(default_factory=dict)  # lap -> causes of its crashes, in order
 
     @property
     def slope(self) -> float | None:
@@ -59,6 +63,8 @@ def load_series(root: Path) -> list[Series]:
                 s.post = float(rec["total"])
             else:
                 s.baseline = float(rec["total"])
+        for crash in summary["crashes"]:
+            s.crashes.setdefault(int(crash["trial"]), []).append(crash_cause(crash))
         if s.totals or s.post is not None or s.baseline is not None:
             series.append(s)
     per_participant: dict[str, int] = {}
@@ -102,12 +108,20 @@ def markdown(series: list[Series], figure: str) -> str:
     ]
     for s in series:
         row = [s.label + ("" if s.status == "finished" else f" ({s.status})"), _fmt(s.baseline)]
-        row += [_fmt(s.totals.get(lap)) for lap in laps]
+        row += [_fmt(s.totals.get(lap)) + (f" {CRASH_MARK}" if lap in s.crashes else "") for lap in laps]
         row += [_fmt(s.post), _fmt(s.slope, signed=True)]
         lines.append("| " + " | ".join(row) + " |")
     mean_row = ["**mean**", "", *[_fmt(mean.get(lap)) for lap in laps], "", f"**{_fmt(mean_slope, signed=True)}**"]
     lines.append("| " + " | ".join(mean_row) + " |")
+    crash_laps = [
+        f"{s.label} lap {lap} ({', '.join(c.replace('_', ' ') for c in causes)})"
+        for s in series
+        for lap, causes in sorted(s.crashes.items())
+    ]
     lines += [
+        "",
+        f"{CRASH_MARK} = a crash in that lap (it ended the lap; its SSQ was taken at once). "
+        + (f"Crash laps: {'; '.join(crash_laps)}." if crash_laps else "No crash laps."),
         "",
         f"Trend of the mean: {_fmt(mean_slope, signed=True)} per trial "
         f"(the study reports +{STUDY_SLOPE:.2f} per trial over six participants).",
@@ -125,9 +139,23 @@ def plot(series: list[Series], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.0, 4.5), dpi=120)
+    any_crash = False
     for s in series:
         laps = sorted(s.totals)
         ax.plot(laps, [s.totals[lap] for lap in laps], marker="o", linewidth=1.2, alpha=0.8, label=s.label)
+        crashed = [lap for lap in laps if lap in s.crashes]
+        if crashed:
+            ax.scatter(
+                crashed,
+                [s.totals[lap] for lap in crashed],
+                marker="x",
+                s=90,
+                color="red",
+                linewidths=2.0,
+                zorder=5,
+                label="crash lap" if not any_crash else None,
+            )
+            any_crash = True
     mean = mean_per_lap(series)
     if mean:
         laps = sorted(mean)
@@ -171,7 +199,9 @@ def report_data(root: Path) -> dict[str, Any]:
     series = load_series(root)
     mean = mean_per_lap(series)
     return {
-        "series": {s.label: {"totals": s.totals, "slope": s.slope, "post": s.post} for s in series},
+        "series": {
+            s.label: {"totals": s.totals, "slope": s.slope, "post": s.post, "crash_laps": s.crashes} for s in series
+        },
         "mean": mean,
         "mean_slope": least_squares_slope(sorted(mean.items())),
     }

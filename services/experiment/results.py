@@ -4,7 +4,8 @@ Layout under the results folder::
 
     <results>/<participant>/s<N>/log.jsonl    every record as it happens, appended and fsynced
                                  session.json the session summarised from the log (atomic rewrite)
-                                 ssq.csv      one row per SSQ administration, all subscales (atomic)
+                                 ssq.csv      one row per SSQ administration, all subscales, with how
+                                              the lap it follows crashed (atomic)
 
 The log is the truth: the summary and the table are derived from it and rewritten whole (temp
 file, fsync, rename), so a crash leaves either the old or the new version, never half of one.
@@ -37,6 +38,7 @@ CSV_COLUMNS = [
     "trial",
     "ended_by",
     "after_crash",
+    "crash_cause",
     "location",
     "exposure_s",
     "session_s",
@@ -161,8 +163,31 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
         "trials": [r for r in records if r.get("type") == "trial_end"],
         "resumes": sum(1 for r in records if r.get("type") == "resume"),
         "fms": [{k: r[k] for k in ("trial", "value", "exposure_s")} for r in records if r.get("type") == "fms"],
-        "ssq": [r for r in records if r.get("type") == "ssq"],
+        "ssq": ssq_with_lap_context(records),
     }
+
+
+def crash_cause(crash: dict[str, Any]) -> str:
+    """What a crash record says happened: the physics reason (``barrier``, ``off_road``) or ``operator``."""
+    if crash.get("source") == "physics":
+        return str(crash.get("cause") or "physics")
+    return str(crash.get("source") or "crash")
+
+
+def ssq_with_lap_context(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The SSQ records, each with what happened in the lap it follows: ``crash_cause`` (why the lap
+    ended in a crash; '' when it did not)."""
+    out = []
+    causes: dict[int, str] = {}  # trial -> cause of its last crash not yet followed by an SSQ
+    for r in records:
+        kind = r.get("type")
+        if kind == "crash":
+            causes[int(r["trial"])] = crash_cause(r)
+        elif kind == "ssq":
+            trial = int(r.get("trial") or 0)
+            cause = causes.pop(trial, "") if trial else ""
+            out.append({**r, "crash_cause": cause if r.get("after_crash") else ""})
+    return out
 
 
 def ssq_table(ssq_records: list[dict[str, Any]]) -> str:
@@ -172,6 +197,7 @@ def ssq_table(ssq_records: list[dict[str, Any]]) -> str:
     for r in ssq_records:
         row = {k: r.get(k) for k in CSV_COLUMNS if not k.startswith("item_")}
         row["lap_time"] = "" if r.get("lap_time") is None else r["lap_time"]
+        row["crash_cause"] = r.get("crash_cause", "")
         row.update({f"item_{i:02d}": v for i, v in enumerate(r["answers"], start=1)})
         w.writerow(row)
     return buf.getvalue()

@@ -3,17 +3,32 @@ from sessions run through the real engine and written by the real results store.
 
 from __future__ import annotations
 
+import csv
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from drivesim.common.messages import PhysicsEvent, PhysicsEventKind
 from drivesim.services.experiment.engine import Engine
 from drivesim.services.experiment.protocol import load_protocol
-from drivesim.services.experiment.report import FIGURE, SUMMARY, least_squares_slope, report_data
-from drivesim.services.experiment.results import SessionStore
+from drivesim.services.experiment.report import (
+    CRASH_MARK,
+    FIGURE,
+    SUMMARY,
+    least_squares_slope,
+    load_series,
+    markdown,
+    report_data,
+)
+from drivesim.services.experiment.results import TABLE, SessionStore
+from drivesim.services.physics.core import PhysicsCore
+from drivesim.services.physics.service import event_message
+from drivesim.services.physics.vehicle import VehicleControls
 
 from ..conftest import child_env
 
@@ -106,3 +121,102 @@ def test_report_of_an_empty_folder_says_so(tmp_path: Path) -> None:
         timeout=60,
     )
     assert done.returncode == 2 and "no SSQ results" in done.stderr
+
+
+# ------------------------------------------------------------------ crash laps
+
+
+def physics_crash(steer: float) -> PhysicsEvent:
+    """A crash as the physics service publishes it: the real core driven off the road."""
+    core = PhysicsCore()
+    speed = 0.0
+    for _ in range(5000):
+        result = core.step(VehicleControls(steering_wheel_angle=0.0 if speed < 15.0 else steer, throttle=0.8), 0.01)
+        speed = result.state.speed
+        crashes = [e for e in result.events if e.kind == "crash"]
+        if crashes:
+            return event_message(crashes[0])
+    raise AssertionError("the car never left the road")
+
+
+def run_outcomes(root: Path, participant: str, outcomes: list[PhysicsEvent | str]) -> None:
+    """A session of the study protocol: each lap ends by the event given, or "operator" (a marked crash)."""
+    store, log = SessionStore.open(root, participant)
+    engine = Engine(load_protocol("study"), store.session, participant)
+    now = 0
+    engine.begin(now, log)
+    now += 120 * S
+    engine.step(now, [])
+    for outcome in outcomes:
+        now += 200 * S
+        if outcome == "operator":
+            engine.mark_crash(now)
+        else:
+            assert isinstance(outcome, PhysicsEvent)
+            engine.step(now, [outcome])
+        for item in range(1, 17):
+            engine.answer(now, engine.administration, item, 1 if item == 1 else 0)
+        store.append(engine.take_records())
+    store.write_derived()
+    store.close()
+
+
+def lap(n: int) -> PhysicsEvent:
+    return PhysicsEvent(kind=PhysicsEventKind.LAP, sim_time=0.0, lap=n, lap_time=200.0)
+
+
+def test_crash_laps_are_marked_in_the_report_the_figure_data_and_the_csv(tmp_path: Path) -> None:
+    left, right = physics_crash(0.6), physics_crash(-0.6)
+    reasons = [str(left.detail["reason"]), str(right.detail["reason"])]
+    assert set(reasons) <= {"off_road", "barrier"}
+    run_outcomes(tmp_path, "P01", [lap(1), left, "operator", lap(4), right, lap(6)])
+    run_outcomes(tmp_path, "P02", [lap(n) for n in range(1, 7)])
+
+    data = report_data(tmp_path)
+    assert data["series"]["P01"]["crash_laps"] == {2: [reasons[0]], 3: ["operator"], 5: [reasons[1]]}
+    assert data["series"]["P02"]["crash_laps"] == {}
+
+    md = markdown(load_series(tmp_path), FIGURE)
+    p01 = next(line for line in md.splitlines() if line.startswith("| P01"))
+    p02 = next(line for line in md.splitlines() if line.startswith("| P02"))
+    cells = [c.strip() for c in p01.strip("|").split("|")]
+    assert [c.endswith(CRASH_MARK) for c in cells[2:8]] == [False, True, True, False, True, False]
+    assert CRASH_MARK not in p02
+    human = [r.replace("_", " ") for r in reasons]
+    assert f"Crash laps: P01 lap 2 ({human[0]}); P01 lap 3 (operator); P01 lap 5 ({human[1]})." in md
+
+    rows = list(csv.DictReader((tmp_path / "P01" / "s1" / TABLE).open()))
+    assert [(r["trial"], r["ended_by"], r["crash_cause"]) for r in rows] == [
+        ("1", "lap", ""),
+        ("2", "crash", reasons[0]),
+        ("3", "crash", "operator"),
+        ("4", "lap", ""),
+        ("5", "crash", reasons[1]),
+        ("6", "lap", ""),
+    ]
+    rows = list(csv.DictReader((tmp_path / "P02" / "s1" / TABLE).open()))
+    assert [r["crash_cause"] for r in rows] == [""] * 6
+
+
+OUTCOME = st.sampled_from(["lap", "barrier", "off_road", "operator"])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(OUTCOME, min_size=6, max_size=6))
+def test_every_crash_lap_and_only_those_carry_their_cause(outcomes: list[str]) -> None:
+    events: list[PhysicsEvent | str] = []
+    for n, outcome in enumerate(outcomes, start=1):
+        if outcome == "lap":
+            events.append(lap(n))
+        elif outcome == "operator":
+            events.append(outcome)
+        else:
+            events.append(PhysicsEvent(kind=PhysicsEventKind.CRASH, sim_time=0.0, lap=0, detail={"reason": outcome}))
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        run_outcomes(root, "P09", events)
+        rows = list(csv.DictReader((root / "P09" / "s1" / TABLE).open()))
+        assert [r["crash_cause"] for r in rows] == ["" if o == "lap" else o for o in outcomes]
+        assert [r["after_crash"] == "True" for r in rows] == [o != "lap" for o in outcomes]
+        crash_laps = report_data(root)["series"]["P09"]["crash_laps"]
+        assert crash_laps == {n: [o] for n, o in enumerate(outcomes, start=1) if o != "lap"}
