@@ -5,7 +5,7 @@ Layout under the results folder::
     <results>/<participant>/s<N>/log.jsonl    every record as it happens, appended and fsynced
                                  session.json the session summarised from the log (atomic rewrite)
                                  ssq.csv      one row per SSQ administration, all subscales, with how
-                                              the lap it follows crashed (atomic)
+                                              the lap it follows crashed and its FMS ratings (atomic)
 
 The log is the truth: the summary and the table are derived from it and rewritten whole (temp
 file, fsync, rename), so a crash leaves either the old or the new version, never half of one.
@@ -43,6 +43,8 @@ CSV_COLUMNS = [
     "exposure_s",
     "session_s",
     "lap_time",
+    "fms_ratings",
+    "fms_last",
     "key_version",
     "nausea",
     "oculomotor",
@@ -176,17 +178,22 @@ def crash_cause(crash: dict[str, Any]) -> str:
 
 def ssq_with_lap_context(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The SSQ records, each with what happened in the lap it follows: ``crash_cause`` (why the lap
-    ended in a crash; '' when it did not)."""
+    ended in a crash; '' when it did not) and ``fms_ratings`` (the FMS ratings given in that lap
+    since its previous SSQ, in order; a lap driven again after a restart keeps the ones already given)."""
     out = []
     causes: dict[int, str] = {}  # trial -> cause of its last crash not yet followed by an SSQ
+    fms: dict[int, list[int]] = {}  # trial -> ratings not yet followed by an SSQ
     for r in records:
         kind = r.get("type")
         if kind == "crash":
             causes[int(r["trial"])] = crash_cause(r)
+        elif kind == "fms":
+            fms.setdefault(int(r["trial"]), []).append(int(r["value"]))
         elif kind == "ssq":
             trial = int(r.get("trial") or 0)
             cause = causes.pop(trial, "") if trial else ""
-            out.append({**r, "crash_cause": cause if r.get("after_crash") else ""})
+            ratings = fms.pop(trial, []) if trial else []
+            out.append({**r, "crash_cause": cause if r.get("after_crash") else "", "fms_ratings": ratings})
     return out
 
 
@@ -198,6 +205,9 @@ def ssq_table(ssq_records: list[dict[str, Any]]) -> str:
         row = {k: r.get(k) for k in CSV_COLUMNS if not k.startswith("item_")}
         row["lap_time"] = "" if r.get("lap_time") is None else r["lap_time"]
         row["crash_cause"] = r.get("crash_cause", "")
+        ratings = r.get("fms_ratings") or []
+        row["fms_ratings"] = " ".join(str(v) for v in ratings)
+        row["fms_last"] = ratings[-1] if ratings else ""
         row.update({f"item_{i:02d}": v for i, v in enumerate(r["answers"], start=1)})
         w.writerow(row)
     return buf.getvalue()

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import csv
 import json
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from drivesim.common.bus import Received
 from drivesim.common.config import ConfigError
@@ -159,3 +162,36 @@ def test_stop_holds_the_car_and_keeps_the_session_resumable(tmp_path: Path) -> N
     again = make(tmp_path)
     again.start(2 * S)
     assert again.state_dict(2 * S)["session"] == "P07-s1"
+
+
+RATINGS = st.lists(st.integers(min_value=0, max_value=20), max_size=4)
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(RATINGS, min_size=3, max_size=3), st.booleans())
+def test_fms_ratings_given_in_a_lap_are_in_its_ssq_row(per_lap: list[list[int]], restart: bool) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        svc = make(root)
+        svc.start(0)
+        now = 121 * S
+        step(svc, now)
+        for n, ratings in enumerate(per_lap, start=1):
+            assert svc.state_dict(now)["phase"] == f"lap {n}"
+            for i, value in enumerate(ratings):
+                now += S
+                svc.control("fms", {"value": value}, now)
+                if restart and n == 2 and i == 0:
+                    # Killed mid-lap and started again: the lap is driven again, its ratings kept.
+                    svc = make(root)
+                    now += S
+                    svc.start(now)
+            now += 100 * S
+            step(svc, now, lap_event(150.0))
+            for item, value in enumerate(ANSWERS, start=1):
+                answer(svc, now + item, n, item, value)
+            now += 17
+        rows = list(csv.DictReader((root / "P07" / "s1" / results.TABLE).open()))
+        assert [r["trial"] for r in rows] == ["1", "2", "3"]
+        assert [r["fms_ratings"] for r in rows] == [" ".join(map(str, ratings)) for ratings in per_lap]
+        assert [r["fms_last"] for r in rows] == [str(ratings[-1]) if ratings else "" for ratings in per_lap]
