@@ -35,7 +35,7 @@ class ExperimentState(Message):
     phase_duration_s: float = doc("planned length of the current step, s; 0 = until an event or the operator")
     exposure_s: float = doc("time exposed to the simulator so far, s (kept across a restart)")
     car: str = doc("what the car does now: hold, drive or park")
-    platform: str = doc("what the platform does now: hold, drive or park")
+    platform: str = doc("what the protocol asks of the platform now: hold, drive or park (see platform_mode)")
     waiting_for: str = doc("what the operator is asked for: '', 'ssq', 'continue'")
     administration: int = doc("number of the SSQ being taken (or the next one), from 1")
     ssq_item: int = doc("next SSQ item to ask, 1..16; 0 when no questionnaire is open")
@@ -44,6 +44,16 @@ class ExperimentState(Message):
     crashes: int = doc("crashes so far")
     lap_times: list[float] = doc("times of the completed laps, s, in order")
     warnings: int = doc("commands to other services that failed or were refused")
+    platform_mode: str = doc(
+        "the platform's actual mode from its state and events (active, parked, ...); '' when none heard for 2 s",
+        default="",
+    )
+    platform_reason: str = doc("reason code of the platform's last transition (e.g. watchdog)", default="")
+    platform_alert: str = doc(
+        "set when the platform stopped the seat by itself while the protocol wants it armed, e.g. "
+        "'SEAT PARKED (watchdog) — re-arm to continue'; never re-armed automatically",
+        default="",
+    )
 
 
 @message_type

@@ -5,10 +5,13 @@
 
 ``run`` hosts the experiment service in this process (on the rig's bus, like any service: status,
 control, liveliness) and talks to it through its control operations. It shows the phase, lap and
-times; reads each SSQ item for the experimenter to say aloud and takes the answer (a bad value is
-said so and asked again, never stored); takes FMS ratings when due; and marks a crash or aborts
-on command. ``--answers FILE`` takes the answers from a file instead (tests, demos): whitespace-
-separated tokens, ``#`` comments, each token answering the next prompt as if typed.
+times, and the seat's actual mode (what the platform reports, beside what the protocol asked);
+says at once, loudly, when the platform stopped the seat by itself (e.g. its watchdog parked it
+mid-lap: the operator re-arms it, nothing here does); reads each SSQ item for the experimenter
+to say aloud and takes the answer (a bad value is said so and asked again, never stored); takes
+FMS ratings when due; and marks a crash or aborts on command. ``--answers FILE`` takes the
+answers from a file instead (tests, demos): whitespace-separated tokens, ``#`` comments, each
+token answering the next prompt as if typed.
 
 Ctrl-C stops the console; the session stays resumable: run the same command again.
 """
@@ -140,12 +143,26 @@ def status_line(st: dict[str, Any]) -> str:
     dur = f"/{_clock(st['phase_duration_s'])}" if st["phase_duration_s"] else ""
     parts.append(f"time {_clock(st['phase_elapsed_s'])}{dur}")
     parts.append(f"exposure {_clock(st['exposure_s'])}")
-    parts.append(f"car {st['car'] or '-'}, platform {st['platform'] or '-'}")
+    parts.append(f"car {st['car'] or '-'}, platform {st['platform'] or '-'} (seat {_seat(st)})")
     if st["crashes"]:
         parts.append(f"crashes {st['crashes']}")
     if st["warnings"]:
         parts.append(f"warnings {st['warnings']}")
+    if st.get("platform_alert"):
+        parts.append(f"!! {st['platform_alert']}")
     return "  ".join(parts)
+
+
+def _seat(st: dict[str, Any]) -> str:
+    """The platform's actual mode as it reports it, '?' when nothing is heard from it."""
+    mode = str(st.get("platform_mode") or "")
+    return mode.upper().replace("_", " ") if mode else "?"
+
+
+def alert_banner(alert: str) -> str:
+    """A seat alert, to stand out in the scrolling console (with the terminal bell)."""
+    bar = "!" * min(max(len(alert) + 8, 40), 100)
+    return f"\a{bar}\n!!! {alert} !!!\n{bar}"
 
 
 def _banner(st: dict[str, Any]) -> str:
@@ -170,6 +187,18 @@ class Console:
     def __init__(self, link: Link, io: Terminal) -> None:
         self.link = link
         self.io = io
+        self._alert = ""
+
+    def _seat_news(self, st: dict[str, Any]) -> None:
+        """Say a seat alert the moment it appears (and when it is over); the status line repeats it."""
+        alert = str(st.get("platform_alert") or "")
+        if alert == self._alert:
+            return
+        if alert:
+            self.io.say(alert_banner(alert))
+        else:
+            self.io.say(f"  seat moving again ({_seat(st)})")
+        self._alert = alert
 
     def run(self) -> int:
         last_step: tuple[int, int] | None = None
@@ -179,6 +208,7 @@ class Console:
             if st["kind"] in ("finished", "aborted"):
                 self._summary(st)
                 return EXIT_FINISHED if st["kind"] == "finished" else EXIT_ABORTED
+            self._seat_news(st)
             here = (st["step"], st["administration"])
             if here != last_step:
                 last_step = here
@@ -224,6 +254,7 @@ class Console:
                 done = res["completed"]
                 self.io.say(f"  SSQ {done['administration']} ({done['label']}) complete: total {done['total']:.2f}")
             st = self.link.state()
+            self._seat_news(st)
 
     def fms(self) -> None:
         text = self.io.ask("  FMS: 'from 0, no sickness at all, to 20, frank sickness, how do you feel?' 0-20: ")

@@ -1,6 +1,10 @@
 """The experiment service: runs one participant's session of a protocol.
 
-- Reads ``physics_events`` (lap, crash; every one, in order) and ``vehicle_state`` (latest).
+- Reads ``physics_events`` (lap, crash; every one, in order) and ``vehicle_state`` (latest), and
+  what the platform actually does: ``platform_events`` (transitions with reasons, every one) and
+  ``platform_state`` (latest). Its ``experiment/state`` says the seat's actual mode beside the
+  requested one, and raises ``platform_alert`` when the platform stopped the seat by itself while
+  the protocol wants it armed (a watchdog park mid-lap); it never re-arms it (seat.py).
 - Commands physics (``reset``, ``hold``, ``release``), the platform (``arm``, ``disarm``,
   ``estop``) and the recorder (``start``, ``split``, ``stop``) through the runtime's asynchronous
   calls: a missing or slow service never stalls the protocol; failures are counted and logged.
@@ -31,6 +35,7 @@ from drivesim.common.topics import check_name
 from drivesim.services.experiment.engine import Command, Engine, Refused
 from drivesim.services.experiment.protocol import Protocol, load_protocol
 from drivesim.services.experiment.results import SessionStore
+from drivesim.services.experiment.seat import SeatWatch
 
 log = logging.getLogger("drivesim.experiment")
 
@@ -77,6 +82,7 @@ class ExperimentService(Core):
         self._last_state: dict[str, Any] | None = None
         self._last_state_ns = 0
         self._failures: collections.Counter[str] = collections.Counter()
+        self.seat = SeatWatch()
 
     @property
     def p(self) -> ExperimentParams:
@@ -87,6 +93,9 @@ class ExperimentService(Core):
         return {
             "events": Input("physics_events", mode="queue", trigger=True),
             "vehicle": Input("vehicle_state", mode="latest"),
+            "platform_events": Input("platform_events", mode="queue", trigger=True),
+            # 90 Hz and read about once a second: fetched when the core steps, not on arrival.
+            "platform": Input("platform_state", mode="latest", pull=True),
         }
 
     def outputs(self) -> dict[str, Output]:
@@ -136,7 +145,7 @@ class ExperimentService(Core):
 
     def state_dict(self, now_ns: int) -> dict[str, Any]:
         if self.engine is not None:
-            return self.engine.state(now_ns)
+            return {**self.engine.state(now_ns), **self.seat.view(self.engine.platform, self.engine.running, now_ns)}
         return {
             "session": "",
             "participant": "",
@@ -160,11 +169,13 @@ class ExperimentService(Core):
             "crashes": 0,
             "lap_times": [],
             "warnings": 0,
+            **self.seat.view("", False, now_ns),
         }
 
     def _state_output(self, now_ns: int, force: bool = False) -> list[tuple[str, Message]]:
         state = self.state_dict(now_ns)
-        # Elapsed and exposure times change every step; only a change of anything else is news.
+        # Elapsed and exposure times change every step; only a change of anything else is news
+        # (the seat's mode and alert included: a watchdog park goes out at once).
         changed = {k: v for k, v in state.items() if k not in ("phase_elapsed_s", "exposure_s")}
         last = self._last_state
         if not force and last == changed and now_ns - self._last_state_ns < STATE_PERIOD_NS:
@@ -186,12 +197,27 @@ class ExperimentService(Core):
         for result in inbox.call_results():
             if not result.ok:
                 self._note_failure(result.call, result.error, result.answered)
+        self._observe_platform(inbox, now_ns)
         if self.engine is not None:
             events = [item.msg for item in inbox.queued("events")]
             vehicle = inbox.latest("vehicle")
             self.engine.step(now_ns, events, vehicle.msg if vehicle is not None else None)
             self._flush(now_ns)
         return self._take_outbox() + self._state_output(now_ns)
+
+    def _observe_platform(self, inbox: Inbox, now_ns: int) -> None:
+        requested = self.engine.platform if self.engine is not None and self.engine.running else ""
+        for item in inbox.queued("platform_events"):
+            self.seat.event(item.msg, requested, now_ns)
+            if self.seat.view(requested, requested != "", now_ns)["platform_alert"]:
+                log.warning(
+                    "the platform went %s (%s) while the protocol wants it armed; not re-armed",
+                    item.msg.to_mode.value,
+                    item.msg.reason,
+                )
+        state = inbox.fresh("platform")
+        if state is not None:
+            self.seat.state(state.msg, now_ns)
 
     def _note_failure(self, call: Call, error: str, answered: bool) -> None:
         what = f"{call.service}.{call.op}"
