@@ -18,8 +18,8 @@ from drivesim.services.experiment.console import Console, Link, Terminal, status
 from drivesim.services.experiment.service import ExperimentParams, ExperimentService
 from drivesim.services.platform.core import Reason
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "platform"))  # its rig and plant, as pytest sees them
-from test_platform_core import Rig, sine
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "platform"))  # the platform tests' rig and plant
+from platform_sim import Rig, sine
 
 S = 1_000_000_000
 ZERO = Pose(pitch=0.0, roll=0.0, yaw=0.0)

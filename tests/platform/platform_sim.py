@@ -10,9 +10,9 @@ import math
 from dataclasses import dataclass, field
 
 from drivesim.services.platform import smc3
-from drivesim.services.platform.core import CoreOutput, PlatformCore
-from drivesim.services.platform.envelope import EnvelopeLimits
-from drivesim.services.platform.kinematics import KinematicsConfig, counts_to_pose
+from drivesim.services.platform.core import CoreConfig, CoreOutput, Mode, PlatformCore
+from drivesim.services.platform.envelope import EnvelopeLimits, PoseCommand
+from drivesim.services.platform.kinematics import NEUTRAL, KinematicsConfig, counts_to_pose, pose_to_counts
 
 MS = 1_000_000
 
@@ -128,3 +128,50 @@ def check_frames(
                 for k in range(3 * n, len(p)):
                     d3 = p[k] - 3 * p[k - n] + 3 * p[k - 2 * n] - p[k - 3 * n]
                     assert abs(d3) <= jerk * h**3 + 8 * q + 1e-9, ("jerk", axis, n, k, d3)
+
+
+TICK = 5 * MS
+CFG = CoreConfig()
+
+
+class Rig:
+    """A core, an ideal plant and a clock stepped every 5 ms."""
+
+    def __init__(self, initial_pose=NEUTRAL, config=CFG):
+        self.core = PlatformCore(config, now_ns=0)
+        counts = pose_to_counts(initial_pose, config.kinematics)
+        pos = {m.channel: float(c) for m, c in zip(config.kinematics.motors, counts, strict=True)}
+        self.plant = IdealPlant(self.core, positions=pos)
+        self.now = 0
+        self.seq = 0
+        self.transitions = []
+        self.outputs = []
+
+    def tick(self, pose=None, *, seq=None):
+        self.now += TICK
+        cmd = None
+        if pose is not None:
+            self.seq += 1
+            cmd = PoseCommand(self.seq if seq is None else seq, self.now, *pose)
+        out = self.core.step(self.now, cmd)
+        self.transitions += out.transitions
+        self.outputs.append(out)
+        self.plant.apply(self.now, out)
+        return out
+
+    def run(self, seconds, pose_fn=None):
+        for _ in range(round(seconds / 0.005)):
+            self.tick(pose_fn(self.now) if pose_fn else None)
+
+    def engage(self, pose_fn=lambda t: (0.0, 0.0, 0.0)):
+        self.run(0.1)
+        assert self.core.arm(self.now) is None
+        deadline = self.now + 15_000 * MS
+        while self.core.mode is not Mode.ACTIVE and self.now < deadline:
+            self.tick(pose_fn(self.now))
+        assert self.core.mode is Mode.ACTIVE
+
+
+def sine(amp_deg=4.0, hz=0.1):
+    a = math.radians(amp_deg)
+    return lambda t: (a * math.sin(2 * math.pi * hz * t / 1e9), a * math.cos(2 * math.pi * hz * t / 1e9), 0.5 * a)

@@ -3,65 +3,17 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
-from platform_sim import MS, IdealPlant, check_frames, contiguous_runs
+from platform_sim import CFG, MS, TICK, Rig, check_frames, contiguous_runs, sine
 
 from drivesim.services.platform import smc3
 from drivesim.services.platform.core import (
     MOVING_MODES,
-    CoreConfig,
     Mode,
     PlatformCore,
     Reason,
     Refusal,
 )
-from drivesim.services.platform.envelope import PoseCommand
-from drivesim.services.platform.kinematics import NEUTRAL, Pose, counts_to_pose, pose_to_counts
-
-TICK = 5 * MS
-CFG = CoreConfig()
-
-
-class Rig:
-    """A core, an ideal plant and a clock stepped every 5 ms."""
-
-    def __init__(self, initial_pose=NEUTRAL, config=CFG):
-        self.core = PlatformCore(config, now_ns=0)
-        counts = pose_to_counts(initial_pose, config.kinematics)
-        pos = {m.channel: float(c) for m, c in zip(config.kinematics.motors, counts, strict=True)}
-        self.plant = IdealPlant(self.core, positions=pos)
-        self.now = 0
-        self.seq = 0
-        self.transitions = []
-        self.outputs = []
-
-    def tick(self, pose=None, *, seq=None):
-        self.now += TICK
-        cmd = None
-        if pose is not None:
-            self.seq += 1
-            cmd = PoseCommand(self.seq if seq is None else seq, self.now, *pose)
-        out = self.core.step(self.now, cmd)
-        self.transitions += out.transitions
-        self.outputs.append(out)
-        self.plant.apply(self.now, out)
-        return out
-
-    def run(self, seconds, pose_fn=None):
-        for _ in range(round(seconds / 0.005)):
-            self.tick(pose_fn(self.now) if pose_fn else None)
-
-    def engage(self, pose_fn=lambda t: (0.0, 0.0, 0.0)):
-        self.run(0.1)
-        assert self.core.arm(self.now) is None
-        deadline = self.now + 15_000 * MS
-        while self.core.mode is not Mode.ACTIVE and self.now < deadline:
-            self.tick(pose_fn(self.now))
-        assert self.core.mode is Mode.ACTIVE
-
-
-def sine(amp_deg=4.0, hz=0.1):
-    a = math.radians(amp_deg)
-    return lambda t: (a * math.sin(2 * math.pi * hz * t / 1e9), a * math.cos(2 * math.pi * hz * t / 1e9), 0.5 * a)
+from drivesim.services.platform.kinematics import Pose, counts_to_pose
 
 
 def test_boots_silent_and_needs_arm_and_one_second_of_stream():
