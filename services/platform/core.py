@@ -233,6 +233,11 @@ class CoreOutput:
     transitions: tuple[Transition, ...]  # since the previous step
 
 
+def _inverse_1x1(s: np.ndarray) -> np.ndarray:
+    """The inverse of a 1×1 matrix (the innovation covariance of one scalar measurement)."""
+    return 1.0 / s
+
+
 class _MotorFeedback:
     """Constant-velocity Kalman filter on one motor's 8-bit read-back (counts)."""
 
@@ -252,6 +257,7 @@ class _MotorFeedback:
             kf.P = np.diag([16.0, 1e4])
             kf.H = np.array([[1.0, 0.0]])
             kf.R = np.array([[2.0]])  # 4-count quantisation (var 4²/12) plus a little noise
+            kf.inv = _inverse_1x1  # filterpy's documented hook; its default, np.linalg.inv, was a third of an update
             self.kf = kf
         else:
             dt = min(1.0, max(1e-4, (now_ns - self.last_ns) / NS_PER_S))
