@@ -52,7 +52,9 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         assert wait_for_tcp(rig.router, 15.0), "the router did not start"
         link = tmp / "smc3"
         rig.drivesim("run", "emulator", "--set", f'link="{link}"')
-        rig.drivesim("run", "platform", "--set", f'serial_port="{link}"')
+        # The longest watchdog the platform allows: these tests are of the page's buttons, and
+        # Chromium drawing in software on the same two cores stalls the chain past 100 ms.
+        rig.drivesim("run", "platform", "--set", f'serial_port="{link}"', "--set", "watchdog_ms=200")
         rig.drivesim("run", "physics")
         rig.drivesim("run", "input")  # the scripted driver
         rig.drivesim("run", "cueing", "--instance", "study")
@@ -172,42 +174,10 @@ def _arm(browser: Any, stack: Stack) -> None:
         actions.close()
 
 
-def test_operator_view_shows_the_track_the_car_and_the_seat_while_it_drives(stack: Stack, browser: Any) -> None:
-    _arm(browser, stack)
-    sub = stack.bus.subscriber("platform_state", "latest")
-    # Wait until the seat visibly moves (the cue of the scripted driver's curves and throttle).
-    assert wait_until(
-        lambda: (s := sub.latest()) is not None and abs(s.msg.delivered.roll) + abs(s.msg.delivered.pitch) > 0.01, 60.0
-    )
-    frames: list[int] = []
-
-    def frame_advances() -> bool:
-        text = _text(browser)
-        if "frame " in text:
-            frames.append(int(text.split("frame ", 1)[1].split()[0]))
-        return len(set(frames)) >= 3
-
-    assert wait_until(frame_advances, 20.0, interval_s=0.3), frames
-    text = _text(browser)
-    # The mode shown is the platform's (this shared machine's load can let the watchdog park the seat).
-    assert f"mode: {_platform(stack).mode.value.upper()}" in text and "following study" in text, text[:600]
-    assert re.search(r"lap \d+ · lap time", text), text[:600]  # the shared stack may be past lap 1
-    shot = stack.shots / "operator-view.png"
-    browser.save_screenshot(str(shot))
-    rgb = _pixels(shot)
-    scene = rgb[:, : int(rgb.shape[1] * 0.68)]  # the 3D view, left of the control panel
-    r, g, b = scene[..., 0], scene[..., 1], scene[..., 2]
-    assert np.mean((r > 120) & (g < 80) & (b < 90)) > 0.001, "the car (red) is not in view"
-    assert np.mean((abs(r - g) < 12) & (abs(g - b) < 14) & (r > 35) & (r < 150)) > 0.05, "no road surface in view"
-    assert np.mean((b > 140) & (r < 110) & (b - r > 60)) > 0.001, "the delivered seat (blue) is not in view"
-    assert np.mean((r > 170) & (g > 80) & (g < 190) & (b < 100)) > 0.0005, "the commanded seat (orange) is not in view"
-    assert np.mean((b > 200) & (g > 170) & (r > 140) & (b > r + 15)) > 0.05, "no sky"
-
-
 @pytest.mark.timeout(600)  # may re-arm a seat the load parked
 def test_driver_view_draws_frames_from_the_seat_and_reports_them(stack: Stack, browser: Any) -> None:
-    if _platform(stack).mode is not PlatformMode.ACTIVE:
-        _arm(browser, stack)
+    # First in the module, armed over the bus: the operator page is opened once, by the tests after.
+    arm_until_active(stack.bus, 150.0, reset_latched=True)
     stack.bus.query("control", _req("skew", reset=True), service="viewer", instance="main")
     browser.get(stack.driver_url)
     drawn: list[int] = []
@@ -238,6 +208,38 @@ def test_driver_view_draws_frames_from_the_seat_and_reports_them(stack: Stack, b
     h = rgb.shape[0]
     assert _share(rgb[: h // 4], (158, 199, 240), 30) > 0.8, "no sky at the top"
     assert _share(rgb[h // 2 : int(h * 0.8)], (68, 68, 74), 30) > 0.15, "no road ahead"
+
+
+def test_operator_view_shows_the_track_the_car_and_the_seat_while_it_drives(stack: Stack, browser: Any) -> None:
+    _arm(browser, stack)
+    sub = stack.bus.subscriber("platform_state", "latest")
+    # Wait until the seat visibly moves (the cue of the scripted driver's curves and throttle).
+    assert wait_until(
+        lambda: (s := sub.latest()) is not None and abs(s.msg.delivered.roll) + abs(s.msg.delivered.pitch) > 0.01, 60.0
+    )
+    frames: list[int] = []
+
+    def frame_advances() -> bool:
+        text = _text(browser)
+        if "frame " in text:
+            frames.append(int(text.split("frame ", 1)[1].split()[0]))
+        return len(set(frames)) >= 3
+
+    assert wait_until(frame_advances, 20.0, interval_s=0.3), frames
+    text = _text(browser)
+    # The mode shown is the platform's (this shared machine's load can let the watchdog park the seat).
+    assert f"mode: {_platform(stack).mode.value.upper()}" in text and "following study" in text, text[:600]
+    assert re.search(r"lap \d+ · lap time", text), text[:600]  # the shared stack may be past lap 1
+    shot = stack.shots / "operator-view.png"
+    browser.save_screenshot(str(shot))
+    rgb = _pixels(shot)
+    scene = rgb[:, : int(rgb.shape[1] * 0.68)]  # the 3D view, left of the control panel
+    r, g, b = scene[..., 0], scene[..., 1], scene[..., 2]
+    assert np.mean((r > 120) & (g < 80) & (b < 90)) > 0.001, "the car (red) is not in view"
+    assert np.mean((abs(r - g) < 12) & (abs(g - b) < 14) & (r > 35) & (r < 150)) > 0.05, "no road surface in view"
+    assert np.mean((b > 140) & (r < 110) & (b - r > 60)) > 0.001, "the delivered seat (blue) is not in view"
+    assert np.mean((r > 170) & (g > 80) & (g < 190) & (b < 100)) > 0.0005, "the commanded seat (orange) is not in view"
+    assert np.mean((b > 200) & (g > 170) & (r > 140) & (b > r + 15)) > 0.05, "no sky"
 
 
 @pytest.mark.timeout(600)  # arming rounds on a machine whose cores the software renderer takes
