@@ -8,7 +8,10 @@ the latency is the platform's wall clock when it wrote that frame's bytes minus 
 when physics started the frame (all on one host, so the two clocks are the same clock).
 
 The floor, in the same run: a raw two-hop Zenoh relay (this process → relay process → this
-process) with the chain's payload sizes, the same QoS and the same rate, doing no work.
+process) with the chain's payload sizes, the same QoS and the same rate, doing no work. Beside
+it the codec floor: the same two hops with real messages, encoded, decoded with every check and
+answered with an encoded command — what three Python processes that validate their messages
+cost before any simulation, algorithm or serial write.
 
 ``--viewer`` runs the chain again per rate with the viewer service running and no page open
 (what the embedded default does when nobody looks), and with its driver and operator pages
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import struct
 import subprocess
@@ -146,15 +150,20 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float, view
     }
 
 
-def floor_run(cfg: RigConfig, rate: float, seconds: float) -> list[float]:
-    """Two hops through a relay process with the chain's payload sizes; one-way latency, µs."""
+def floor_run(cfg: RigConfig, rate: float, seconds: float, codec: bool = False) -> list[float]:
+    """Two hops through a relay process with the chain's payload sizes; one-way latency, µs.
+
+    ``codec``: real messages, encoded here, decoded and answered with an encoded command by the
+    relay, decoded here (see ``relay.py``): the floor for Python processes that validate what
+    they receive, with no simulation, algorithm or serial line."""
     prefix = f"drivesim/{cfg.rig}/floor/{uuid.uuid4().hex[:6]}"
-    state_bytes = len(encode(_sample_state()))
+    state = _sample_state()
+    state_bytes = len(encode(state))
     command_bytes = len(encode(PlatformCommand(pose=Pose(pitch=0.0, roll=0.0, yaw=0.0), instance="study",
                                                algorithm="study", frame=1, stamp_ns=1, seq=1)))  # fmt: skip
     relay = subprocess.Popen(
         [sys.executable, "-m", "tests.bench.relay", cfg.zenoh.router, cfg.rig, f"{prefix}/a", f"{prefix}/b",
-         str(command_bytes), "platform_command"],
+         str(command_bytes), "platform_command", *(["codec"] if codec else [])],
         env=child_env(), stdout=subprocess.PIPE,
     )  # fmt: skip
     lat: list[float] = []
@@ -165,7 +174,10 @@ def floor_run(cfg: RigConfig, rate: float, seconds: float) -> list[float]:
         with zenoh.open(zenoh_config(cfg.zenoh, "peer")) as src, zenoh.open(zenoh_config(cfg.zenoh, "peer")) as sink:
 
             def on_sample(sample: zenoh.Sample) -> None:
-                _, sent = struct.unpack_from("<qq", sample.payload.to_bytes())
+                if codec:
+                    sent = decode(PlatformCommand, sample.payload.to_bytes(), f"{prefix}/b").stamp_ns
+                else:
+                    _, sent = struct.unpack_from("<qq", sample.payload.to_bytes())
                 with lock:
                     lat.append((time.time_ns() - sent) / 1e3)
 
@@ -179,7 +191,11 @@ def floor_run(cfg: RigConfig, rate: float, seconds: float) -> list[float]:
             seq = 0
             while next_t < end:
                 seq += 1
-                pub.put(struct.pack("<qq", seq, time.time_ns()) + pad)
+                now = time.time_ns()
+                if codec:
+                    pub.put(encode(dataclasses.replace(state, frame=seq, seq=seq, stamp_ns=now)))
+                else:
+                    pub.put(struct.pack("<qq", seq, now) + pad)
                 next_t += period
                 delay = next_t - time.monotonic()
                 if delay > 0:
@@ -296,6 +312,10 @@ def main() -> None:
             floor = floor_run(cfg, rate, min(opts.seconds, 30.0))
             f50, f99, fmax = summary(floor)
             rows.append([f"floor: 2-hop relay at {rate:g} Hz", len(floor), f50, f99, fmax, "-", "-", "-"])
+            codec = floor_run(cfg, rate, min(opts.seconds, 30.0), codec=True)
+            c50, c99, cmax = summary(codec)
+            rows.append([f"codec floor: the relay decodes and encodes, {rate:g} Hz", len(codec), c50, c99, cmax,
+                         "-", "-", f"{c50 / f50:.2f}×"])  # fmt: skip
             for mode in modes:
                 res = chain_run(cfg, args, rate, opts.seconds, mode)
                 label = f"{rate:g} Hz" + (f", {VIEWER_MODES[mode]}" if opts.viewer else "")
