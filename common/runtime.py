@@ -582,8 +582,9 @@ def build_core(core_cls: type[Core], cfg: Any, instance: str, extra: dict[str, A
     return core_cls(params, check_name(instance, "instance"))
 
 
-def run_core(core: Core, bus: Bus, clock: Clock) -> int:
-    """Run a core on an open bus in this process until SIGINT/SIGTERM; returns the exit code."""
+def run_core(core: Core, bus: Bus, clock: Clock, ready: Callable[[], None] | None = None) -> int:
+    """Run a core on an open bus in this process until SIGINT/SIGTERM; returns the exit code.
+    ``ready`` is called once everything is declared on the bus and the core runs."""
     shell = ServiceShell(core, bus, clock)
     install_stop_signals(shell.request_stop)
-    return shell.run()
+    return shell.run(ready)

@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="how to join: peer (same host as the router) or client (another machine); default from the rig file",
     )  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    p.add_argument(
+        "--ready-file", metavar="FILE",
+        help="create FILE once the service is on the bus and running (for launchers that start others after it)",
+    )  # fmt: skip
     rig_options(p)
 
     p = sub.add_parser("router", help="run the rig's Zenoh router alone")
@@ -183,8 +187,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise
     except Exception as exc:  # zenoh raises its own error type for an unreachable router
         raise ConfigError(unreachable(cfg, exc, core.service)) from None
+    ready = (lambda: Path(args.ready_file).touch()) if args.ready_file else None
     with bus:
-        return run_core(core, bus, SystemClock())
+        return run_core(core, bus, SystemClock(), ready=ready)
 
 
 def cmd_router(args: argparse.Namespace) -> int:

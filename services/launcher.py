@@ -2,7 +2,9 @@
 
 A profile is data (``deploy/profiles/NAME.toml``): which services run, as which instance, on
 which host, with what restart policy. The launcher starts the router first (so a crashing
-service never takes the bus down), then each service as its own child process. A child that
+service never takes the bus down), then this host's recorder, waiting until it has subscribed
+(so a recording holds every service's first frame and parameters), then each other service as
+its own child process. A child that
 dies is restarted with exponential backoff; Ctrl-C or SIGTERM stops the services, then the
 router, and nothing is left running (children also get SIGTERM if the launcher itself dies).
 """
@@ -12,10 +14,12 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -29,6 +33,7 @@ log = logging.getLogger("drivesim.launcher")
 
 RESTART_POLICIES = ("always", "on-failure", "never")
 STOP_GRACE_S = 1.5  # then SIGKILL: every child is gone within 2 s of Ctrl-C
+RECORDER_READY_S = 20.0  # the others wait this long for a recorder to subscribe
 
 
 @dataclass(frozen=True)
@@ -216,9 +221,12 @@ class Launcher:
         self.children: list[Child] = []
         if profile.router_host == host:
             self.children.append(Child(None, [*py, "router", *common]))
+        self._ready_dir = Path(tempfile.mkdtemp(prefix="drivesim-up-"))
         for spec in profile.processes:
             if spec.host == host:
                 argv = [*py, "run", spec.target, "--instance", spec.instance, *common, *spec.args]
+                if spec.service == "recorder":
+                    argv += ["--ready-file", str(self._ready_file(spec))]
                 self.children.append(Child(spec, argv))
         check_hosts(profile, cfg)
         if not self.children:
@@ -226,6 +234,27 @@ class Launcher:
                 f"profile {profile.name} runs nothing on host {host!r}; its hosts: {', '.join(profile.hosts())} "
                 "(start this machine's part with --host NAME)"
             )
+
+    def _ready_file(self, spec: ProcessSpec) -> Path:
+        return self._ready_dir / f"{spec.service}-{spec.instance}.ready"
+
+    def _start_order(self) -> list[Child]:
+        """The router, then this host's recorders, then everything else."""
+        first = [c for c in self.children if c.spec is None]
+        recorders = [c for c in self.children if c.spec is not None and c.spec.service == "recorder"]
+        return first + recorders + [c for c in self.children if c not in first and c not in recorders]
+
+    def _wait_recorder(self, child: Child) -> None:
+        """Wait until a recorder subscribes, so the recording holds the session from its first frame."""
+        assert child.spec is not None and child.proc is not None
+        ready = self._ready_file(child.spec)
+        deadline = time.monotonic() + RECORDER_READY_S
+        while not ready.exists() and not self._stopping:
+            if child.proc.poll() is not None or time.monotonic() > deadline:
+                why = "exited" if child.proc.poll() is not None else f"was not running after {RECORDER_READY_S:g} s"
+                log.warning("%s %s; starting the others anyway (the recording misses their start)", child.name, why)
+                return
+            time.sleep(0.05)
 
     def _start(self, child: Child) -> None:
         child.proc = subprocess.Popen(child.argv, start_new_session=True, preexec_fn=_die_with_parent)
@@ -243,13 +272,15 @@ class Launcher:
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
         try:
-            for child in self.children:
+            for child in self._start_order():
                 if self._stopping:
                     break
                 self._start(child)
                 if child.spec is None and not wait_for_tcp(self.cfg.zenoh.router, 10.0):
                     log.error("the router did not come up on %s", self.cfg.zenoh.router)
                     self._stopping = True
+                elif child.spec is not None and child.spec.service == "recorder":
+                    self._wait_recorder(child)
             names = ", ".join(c.name for c in self.children)
             log.info("rig %s up on %s: %s (Ctrl-C stops all)", self.cfg.rig, self.cfg.zenoh.router, names)
             while not self._stopping:
@@ -287,27 +318,26 @@ class Launcher:
             child.backoff_s = min(child.backoff_s * 2, 10.0)
 
     def _stop_all(self) -> None:
-        # Services first (the platform parks on SIGTERM), the router last.
-        order = [c for c in self.children if c.spec is not None] + [c for c in self.children if c.spec is None]
-        live = [c for c in order if c.proc is not None and c.proc.poll() is None]
-        for child in live:
-            if child.spec is not None:
-                child.proc.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
-        deadline = time.monotonic() + STOP_GRACE_S * 0.7
-        for child in live:
-            if child.spec is not None:
+        # Services first (the platform parks on SIGTERM), then the recorders (so the recording
+        # holds how the others stopped), the router last; every stage within its share of the grace.
+        def stage(c: Child) -> int:
+            return 2 if c.spec is None else 1 if c.spec.service == "recorder" else 0
+
+        live = [c for c in self.children if c.proc is not None and c.proc.poll() is None]
+        for n, share in enumerate((0.6, 0.2, 0.2)):
+            group = [c for c in live if stage(c) == n]
+            for child in group:
+                if child.proc is not None and child.proc.poll() is None:
+                    child.proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + STOP_GRACE_S * share
+            for child in group:
                 _wait(child, deadline)
-        for child in live:
-            if child.spec is None and child.proc is not None and child.proc.poll() is None:
-                child.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + STOP_GRACE_S * 0.3
-        for child in live:
-            _wait(child, deadline)
         for child in live:
             if child.proc is not None and child.proc.poll() is None:
                 log.warning("%s did not stop in time; killing it", child.name)
                 child.proc.kill()
                 child.proc.wait()
+        shutil.rmtree(self._ready_dir, ignore_errors=True)
         log.info("all processes stopped")
 
 

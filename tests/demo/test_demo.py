@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgpack
 import pytest
 from mcap.reader import make_reader
 
@@ -64,6 +65,16 @@ def test_demo_runs_every_service_and_says_where_everything_is(tmp_path: Path) ->
             topics |= {c.topic for c in summary.channels.values()}
     for key in ("physics/state", "input/controls", "cueing/study/command", "platform/state"):
         assert any(t.endswith(key) for t in topics), (key, topics)
+    # `drivesim up` starts the recorder first and the others once it has subscribed: the
+    # recording holds every service's parameters as it started and physics from its first frame.
+    first_seq: dict[str, int] = {}
+    with recordings[0].open("rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            key = channel.topic.split("/", 2)[2]
+            first_seq.setdefault(key, msgpack.unpackb(message.data)["seq"])
+    assert first_seq.get("physics/state") == 0, first_seq
+    for service in ("platform", "physics", "input", "cueing"):
+        assert any(k.startswith(f"params/{service}/") for k in first_seq), (service, sorted(first_seq))
     assert (out / "fidelity" / "fidelity.md").exists()
     for where in ("recording", "results", "SSQ report", "cueing analysis"):
         assert where in done.stdout
