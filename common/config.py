@@ -360,21 +360,24 @@ def _looks_like_file(value: str, base: Path) -> bool:
     return value.endswith(".toml") or "/" in value or os.sep in value or (base / value).is_file()
 
 
-# Service parameters that name a file; a relative one is relative to the rig file, like certs.
-_RIG_RELATIVE_FILES: dict[str, tuple[str, ...]] = {"input": ("profile",)}
+# Service parameters that name a file or a shipped name (a relative file is relative to the rig
+# file, like certs), and parameters that name a folder (always relative to the rig file).
+_RIG_RELATIVE_FILES: dict[str, tuple[str, ...]] = {"input": ("profile",), "experiment": ("protocol",)}
+_RIG_RELATIVE_DIRS: dict[str, tuple[str, ...]] = {"experiment": ("results_dir",), "recorder": ("output_dir",)}
 
 
 def _resolve_rig_relative_files(services: dict[str, dict[str, Any]], base: Path) -> None:
-    """Make relative file parameters absolute against the rig file's folder (in place); absolute
-    paths and shipped names (e.g. profile = "g920") are kept as they are."""
-    for service, names in _RIG_RELATIVE_FILES.items():
-        table = services.get(service)
-        if not table:
-            continue
-        for name in names:
-            value = table.get(name)
-            if isinstance(value, str) and value and not Path(value).is_absolute() and _looks_like_file(value, base):
-                table[name] = str(base / value)
+    """Make relative file and folder parameters absolute against the rig file's folder (in
+    place); absolute paths and shipped names (e.g. profile = "g920") are kept as they are."""
+    for table_of, is_path in ((_RIG_RELATIVE_FILES, _looks_like_file), (_RIG_RELATIVE_DIRS, lambda _v, _b: True)):
+        for service, names in table_of.items():
+            table = services.get(service)
+            if not table:
+                continue
+            for name in names:
+                value = table.get(name)
+                if isinstance(value, str) and value and not Path(value).is_absolute() and is_path(value, base):
+                    table[name] = str(base / value)
 
 
 def load_rig(path: str | os.PathLike[str] | None = None) -> RigConfig:

@@ -126,3 +126,23 @@ def test_config_show_prints_the_effective_config(tmp_path: Path) -> None:
     )
     assert out.returncode == 2
     assert f"{bad}:5: zenoh.mode: must be 'peer' or 'client'" in out.stderr
+
+
+def test_relative_folders_and_protocol_files_in_a_rig_file_are_relative_to_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rig_dir = tmp_path / "lab"
+    (rig_dir / "protocols").mkdir(parents=True)
+    (rig_dir / "protocols" / "short.toml").write_text("")
+    (rig_dir / "rig.toml").write_text(
+        '[services.recorder]\noutput_dir = "runs"\n'
+        '[services.experiment]\nresults_dir = "../shared/results"\nprotocol = "protocols/short.toml"\n'
+    )
+    (rig_dir / "shipped.toml").write_text('[services.experiment]\nprotocol = "study"\n')
+    monkeypatch.chdir(tmp_path / "lab" / "protocols")  # anywhere but the rig file's folder
+
+    cfg = load_rig(Path("..") / "rig.toml")
+    assert cfg.services["recorder"]["output_dir"] == str(rig_dir.resolve() / "runs")
+    assert Path(cfg.services["experiment"]["results_dir"]).resolve() == (tmp_path / "shared" / "results").resolve()
+    assert Path(cfg.services["experiment"]["protocol"]).resolve() == (rig_dir / "protocols" / "short.toml").resolve()
+    assert load_rig(rig_dir / "shipped.toml").services["experiment"]["protocol"] == "study"  # a shipped name
