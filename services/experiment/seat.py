@@ -37,6 +37,7 @@ class SeatWatch:
         self.reason = ""  # reason of the last transition heard
         self._heard_ns: int | None = None
         self._alert: _Alert | None = None
+        self._wanted_since_ns: int | None = None  # since when the protocol wants the seat armed
 
     def event(self, ev: PlatformEvent, requested: str, now_ns: int) -> None:
         """A mode transition; ``requested`` is what the protocol asks of the platform right now."""
@@ -69,13 +70,23 @@ class SeatWatch:
         mode = self.mode.value if fresh and self.mode is not None else ""
         alert = ""
         if running and requested in ARMED_REQUESTS:
+            if self._wanted_since_ns is None:
+                self._wanted_since_ns = now_ns
+            silent_ns = now_ns - max(self._heard_ns or 0, self._wanted_since_ns)
             if self._alert is not None:
                 alert = alert_text(self._alert.mode, self._alert.reason)
             elif fresh and self.mode in (PlatformMode.ESTOP, PlatformMode.FAULT):
                 # Latched before this session heard the transition: arming cannot have worked.
                 alert = alert_text(self.mode, self.reason)
+            elif not fresh and silent_ns > STALE_NS:
+                # The platform died or its link is gone; the seat's firmware may hold the last pose.
+                alert = (
+                    f"NO WORD FROM THE PLATFORM for {silent_ns / 1e9:.0f} s — is it running? "
+                    "(drivesim status platform; the seat may hold its last pose)"
+                )
         else:
             self._alert = None  # the protocol parks the seat itself (or the session is over)
+            self._wanted_since_ns = None
         reason = self._alert.reason if self._alert is not None else self.reason
         return {"platform_mode": mode, "platform_reason": reason if mode else "", "platform_alert": alert}
 

@@ -108,15 +108,29 @@ def test_a_watchdog_park_mid_lap_is_shown_at_once_and_never_rearmed(tmp_path: Pa
     assert "seat moving again (ARMING)" in screen.getvalue()
 
 
-def test_no_platform_heard_shows_unknown_and_no_alert(tmp_path: Path) -> None:
+def test_a_platform_gone_silent_shows_unknown_and_alerts_while_the_seat_should_move(tmp_path: Path) -> None:
     svc = make(tmp_path)
     svc.start(0)
     feed(svc, S, [], PlatformMode.ACTIVE)
-    assert svc.state_dict(2 * S)["platform_mode"] == "active"
-    feed(svc, 10 * S, [])  # nothing from the platform for 9 s
+    st = svc.state_dict(2 * S)
+    assert st["kind"] != "" and st["platform"] in ("hold", "drive")  # the protocol wants the seat armed
+    assert st["platform_mode"] == "active" and st["platform_alert"] == ""
+    feed(svc, 10 * S, [])  # nothing from the platform for 9 s: dead, or its link is gone
     st = svc.state_dict(10 * S)
-    assert st["platform_mode"] == "" and st["platform_alert"] == ""
+    assert st["platform_mode"] == "" and st["platform_alert"].startswith("NO WORD FROM THE PLATFORM for 9 s")
     assert "(seat ?)" in status_line(st)
+    feed(svc, 11 * S, [], PlatformMode.ACTIVE)  # heard again
+    assert svc.state_dict(11 * S)["platform_alert"] == ""
+
+
+def test_no_platform_ever_heard_alerts_once_the_seat_should_have_answered(tmp_path: Path) -> None:
+    svc = make(tmp_path)
+    svc.start(0)
+    feed(svc, S, [])
+    assert svc.state_dict(S)["platform_alert"] == ""  # just started: give it a moment
+    feed(svc, 4 * S, [])
+    # Counted from the session's start at 0, when the protocol first wanted the seat armed.
+    assert svc.state_dict(4 * S)["platform_alert"].startswith("NO WORD FROM THE PLATFORM for 4 s")
 
 
 MODES = st.sampled_from(list(PlatformMode))
