@@ -4,9 +4,9 @@ A profile is data (``deploy/profiles/NAME.toml``): which services run, as which 
 which host, with what restart policy. The launcher starts the router first (so a crashing
 service never takes the bus down), then this host's recorder, waiting until it has subscribed
 (so a recording holds every service's first frame and parameters), then each other service as
-its own child process. A child that
-dies is restarted with exponential backoff; Ctrl-C or SIGTERM stops the services, then the
-router, and nothing is left running (children also get SIGTERM if the launcher itself dies).
+its own child process. A child that dies is restarted with exponential backoff; Ctrl-C or
+SIGTERM stops the services, then the recorder, then the router, and nothing is left running
+(children also get SIGTERM if the launcher itself dies).
 """
 
 from __future__ import annotations
@@ -228,6 +228,8 @@ class Launcher:
                 if spec.service == "recorder":
                     argv += ["--ready-file", str(self._ready_file(spec))]
                 self.children.append(Child(spec, argv))
+        if not any(c.spec is not None and c.spec.service == "recorder" for c in self.children):
+            shutil.rmtree(self._ready_dir, ignore_errors=True)  # nothing will be ready here
         check_hosts(profile, cfg)
         if not self.children:
             raise ConfigError(
@@ -251,7 +253,7 @@ class Launcher:
         deadline = time.monotonic() + RECORDER_READY_S
         while not ready.exists() and not self._stopping:
             if child.proc.poll() is not None or time.monotonic() > deadline:
-                why = "exited" if child.proc.poll() is not None else f"was not running after {RECORDER_READY_S:g} s"
+                why = "exited" if child.proc.poll() is not None else f"had not subscribed after {RECORDER_READY_S:g} s"
                 log.warning("%s %s; starting the others anyway (the recording misses their start)", child.name, why)
                 return
             time.sleep(0.05)
