@@ -10,31 +10,19 @@ import pytest
 
 from drivesim.common.bus import Received
 from drivesim.common.config import ConfigError
-from drivesim.common.messages import PlatformCommand, PlatformMode, PlatformState, Pose, VehicleState
+from drivesim.common.messages import PlatformCommand, PlatformState, Pose, VehicleState
 from drivesim.common.runtime import ControlError, Inbox
 from drivesim.services.cueing.base import GRAVITY
 from drivesim.services.cueing.service import CueingParams, CueingService
 from drivesim.services.cueing.study import StudyCueing, StudyParams
 from drivesim.services.registry import load_core_class
+from tests.support.messages import platform_state
 
 from .states import DT, vehicle_state
 
 
 def make(instance: str = "study", **params: Any) -> CueingService:
     return CueingService(CueingParams.from_mapping(params), instance)
-
-
-def platform_state(delivered: Pose) -> PlatformState:
-    return PlatformState(
-        mode=PlatformMode.ACTIVE,
-        commanded=delivered,
-        limited=delivered,
-        delivered=delivered,
-        motor_targets=(512, 512, 512),
-        motor_feedback=(512, 512, 512),
-        faults=[],
-        write_stamp_ns=0,
-    )
 
 
 def feed(core: CueingService, state: VehicleState | None, platform: PlatformState | None = None) -> list[Any]:
@@ -55,7 +43,7 @@ def test_one_command_per_frame_with_that_frames_id_instance_and_term() -> None:
         assert isinstance(cmd, PlatformCommand)
         assert (cmd.frame, cmd.instance, cmd.algorithm, cmd.term) == (k, "study", "study", 3)
     assert cmd.pose.pitch == pytest.approx(0.4 / GRAVITY, rel=1e-3)
-    assert feed(core, None, platform_state(cmd.pose)) == []  # no new frame, no command
+    assert feed(core, None, platform_state(pose=cmd.pose)) == []  # no new frame, no command
 
 
 def test_a_repeated_frame_is_not_answered_twice_and_gaps_are_counted() -> None:
@@ -82,7 +70,7 @@ def test_filters_run_on_simulated_time_so_a_skipped_frame_keeps_the_dynamics() -
 def test_first_frame_primes_from_the_delivered_pose() -> None:
     core = make(algorithm="classical")
     delivered = Pose(pitch=math.radians(2.0), roll=math.radians(-4.0), yaw=math.radians(3.0))
-    (cmd,) = feed(core, vehicle_state(0, ax=1.0), platform_state(delivered))
+    (cmd,) = feed(core, vehicle_state(0, ax=1.0), platform_state(pose=delivered))
     assert cmd.pose.pitch == pytest.approx(delivered.pitch, abs=math.radians(3.0) * DT * 1.01)
     assert cmd.pose.roll == pytest.approx(delivered.roll, abs=math.radians(3.0) * DT * 1.01)
     assert core.status_detail()["primed_from"]["source"] == "delivered"
@@ -124,7 +112,7 @@ def test_prime_control_uses_the_delivered_pose_or_a_given_one() -> None:
     core = make()
     with pytest.raises(ControlError, match="no platform_state"):
         core.control("prime", {}, 0)
-    feed(core, vehicle_state(0), platform_state(Pose(pitch=0.0, roll=0.0, yaw=0.0)))
+    feed(core, vehicle_state(0), platform_state(pose=Pose(pitch=0.0, roll=0.0, yaw=0.0)))
     given = {"pitch": 0.05, "roll": -0.02, "yaw": 0.1}
     result = core.control("prime", {"pose": given}, 0)
     assert result["source"] == "given" and result["frame"] == 0

@@ -54,25 +54,40 @@ def answers(n_slight: int) -> list[int]:
     return a
 
 
-def run_session(root: Path, participant: str, per_lap: list[int], crash_lap: int | None = None) -> None:
+def drive_session(root: Path, participant: str, laps: list[tuple[PhysicsEvent | str, list[int]]],
+                  post_ssq: bool) -> None:  # fmt: skip
+    """A session of the study protocol: each lap ends by the event given, or "operator" (a marked
+    crash), and is followed by its SSQ answers; then, if asked, the post-exposure SSQ (all 0)."""
     store, log = SessionStore.open(root, participant)
     engine = Engine(load_protocol("study"), store.session, participant)
     now = 0
     engine.begin(now, log)
     now += 120 * S
     engine.step(now, [])
-    for lap, n_slight in enumerate(per_lap, start=1):
+    for outcome, ssq in laps:
         now += 200 * S
-        kind = PhysicsEventKind.CRASH if lap == crash_lap else PhysicsEventKind.LAP
-        engine.step(now, [PhysicsEvent(kind=kind, sim_time=0.0, lap=lap, lap_time=200.0)])
-        for item, value in enumerate(answers(n_slight), start=1):
+        if outcome == "operator":
+            engine.mark_crash(now)
+        else:
+            assert isinstance(outcome, PhysicsEvent)
+            engine.step(now, [outcome])
+        for item, value in enumerate(ssq, start=1):
             engine.answer(now, engine.administration, item, value)
         store.append(engine.take_records())
-    for item in range(1, 17):
-        engine.answer(now, engine.administration, item, 0)
-    store.append(engine.take_records())
+    if post_ssq:
+        for item in range(1, 17):
+            engine.answer(now, engine.administration, item, 0)
+        store.append(engine.take_records())
     store.write_derived()
     store.close()
+
+
+def run_session(root: Path, participant: str, per_lap: list[int], crash_lap: int | None = None) -> None:
+    laps: list[tuple[PhysicsEvent | str, list[int]]] = []
+    for lap, n_slight in enumerate(per_lap, start=1):
+        kind = PhysicsEventKind.CRASH if lap == crash_lap else PhysicsEventKind.LAP
+        laps.append((PhysicsEvent(kind=kind, sim_time=0.0, lap=lap, lap_time=200.0), answers(n_slight)))
+    drive_session(root, participant, laps, post_ssq=True)
 
 
 def test_least_squares_slope() -> None:
@@ -140,25 +155,8 @@ def physics_crash(steer: float) -> PhysicsEvent:
 
 
 def run_outcomes(root: Path, participant: str, outcomes: list[PhysicsEvent | str]) -> None:
-    """A session of the study protocol: each lap ends by the event given, or "operator" (a marked crash)."""
-    store, log = SessionStore.open(root, participant)
-    engine = Engine(load_protocol("study"), store.session, participant)
-    now = 0
-    engine.begin(now, log)
-    now += 120 * S
-    engine.step(now, [])
-    for outcome in outcomes:
-        now += 200 * S
-        if outcome == "operator":
-            engine.mark_crash(now)
-        else:
-            assert isinstance(outcome, PhysicsEvent)
-            engine.step(now, [outcome])
-        for item in range(1, 17):
-            engine.answer(now, engine.administration, item, 1 if item == 1 else 0)
-        store.append(engine.take_records())
-    store.write_derived()
-    store.close()
+    """Laps ending by the events given (or "operator"), each SSQ with item 1 slight; no post SSQ."""
+    drive_session(root, participant, [(o, [1] + [0] * 15) for o in outcomes], post_ssq=False)
 
 
 def lap(n: int) -> PhysicsEvent:

@@ -12,35 +12,22 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivesim.common.bus import Received
-from drivesim.common.messages import PlatformEvent, PlatformMode, PlatformState, Pose
+from drivesim.common.messages import PlatformEvent, PlatformMode
 from drivesim.common.runtime import Inbox
 from drivesim.services.experiment.console import Console, Link, Terminal, status_line
 from drivesim.services.experiment.service import ExperimentParams, ExperimentService
 from drivesim.services.platform.core import Reason
+from tests.support.messages import platform_state
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "platform"))  # the platform tests' rig and plant
 from platform_sim import Rig, sine
 
 S = 1_000_000_000
-ZERO = Pose(pitch=0.0, roll=0.0, yaw=0.0)
 
 
 def make(root: Path) -> ExperimentService:
     params = ExperimentParams.from_mapping({"participant": "P01", "protocol": "study", "results_dir": str(root)})
     return ExperimentService(params, "main")
-
-
-def platform_state(mode: PlatformMode) -> PlatformState:
-    return PlatformState(
-        mode=mode,
-        commanded=ZERO,
-        limited=ZERO,
-        delivered=ZERO,
-        motor_targets=(512, 512, 512),
-        motor_feedback=(512, 512, 512),
-        faults=[],
-        write_stamp_ns=0,
-    )
 
 
 def feed(svc: ExperimentService, now: int, events: list[PlatformEvent], state: PlatformMode | None = None) -> list:

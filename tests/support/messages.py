@@ -1,0 +1,21 @@
+"""Messages the tests build often."""
+
+from __future__ import annotations
+
+from drivesim.common.messages import PlatformMode, PlatformState, Pose
+
+ZERO = Pose(pitch=0.0, roll=0.0, yaw=0.0)
+
+
+def platform_state(mode: PlatformMode = PlatformMode.ACTIVE, pose: Pose = ZERO) -> PlatformState:
+    """A platform state holding ``pose`` (commanded, limited and delivered alike), motors centred."""
+    return PlatformState(
+        mode=mode,
+        commanded=pose,
+        limited=pose,
+        delivered=pose,
+        motor_targets=(512, 512, 512),
+        motor_feedback=(512, 512, 512),
+        faults=[],
+        write_stamp_ns=0,
+    )
