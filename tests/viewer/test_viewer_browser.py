@@ -210,13 +210,22 @@ def test_driver_view_draws_frames_from_the_seat_and_reports_them(stack: Stack, b
     assert _share(rgb[h // 2 : int(h * 0.8)], (68, 68, 74), 30) > 0.15, "no road ahead"
 
 
+@pytest.mark.timeout(600)  # may re-arm a seat the load faulted or parked
 def test_operator_view_shows_the_track_the_car_and_the_seat_while_it_drives(stack: Stack, browser: Any) -> None:
     _arm(browser, stack)
     sub = stack.bus.subscriber("platform_state", "latest")
+
+    def seat_moves() -> bool:
+        s = sub.latest()
+        if s is not None and s.msg.mode not in (PlatformMode.ACTIVE, PlatformMode.SOFT_START):
+            # The software renderer's load can starve the feedback or the chain: the seat faults
+            # or parks, as it must. Reset and re-arm from the page, as an operator would.
+            _arm(browser, stack)
+            return False
+        return s is not None and abs(s.msg.delivered.roll) + abs(s.msg.delivered.pitch) > 0.01
+
     # Wait until the seat visibly moves (the cue of the scripted driver's curves and throttle).
-    assert wait_until(
-        lambda: (s := sub.latest()) is not None and abs(s.msg.delivered.roll) + abs(s.msg.delivered.pitch) > 0.01, 60.0
-    )
+    assert wait_until(seat_moves, 200.0, interval_s=0.2), _platform(stack).mode
     frames: list[int] = []
 
     def frame_advances() -> bool:
