@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import enum
 import math
 import typing
 
@@ -25,44 +24,7 @@ from drivesim.common.messages import (
     encode,
 )
 from drivesim.common.messages.base import Struct
-
-
-def _example_value(tp: typing.Any, draw: st.DrawFn) -> typing.Any:
-    """A valid value for one annotation, drawn independently of the validator under test."""
-    if tp is float:
-        return draw(st.floats(allow_nan=False, allow_infinity=False, width=64))
-    if tp is int:
-        return draw(st.integers(-(2**63), 2**63 - 1))
-    if tp is bool:
-        return draw(st.booleans())
-    if tp is str:
-        return draw(st.text(max_size=8))
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        return draw(st.sampled_from(list(tp)))
-    if isinstance(tp, type) and issubclass(tp, Struct):
-        return _example(tp, draw)
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin is tuple:
-        return tuple(_example_value(a, draw) for a in args)
-    if origin is list:
-        return [_example_value(args[0], draw) for _ in range(draw(st.integers(0, 3)))]
-    if origin is dict:
-        keys = draw(st.lists(st.text(max_size=5), max_size=3, unique=True))
-        return {k: _example_value(args[1], draw) for k in keys}
-    if origin in (typing.Union, __import__("types").UnionType):
-        inner = next(a for a in args if a is not type(None))
-        return None if draw(st.booleans()) else _example_value(inner, draw)
-    return draw(st.one_of(st.none(), st.integers(-100, 100), st.text(max_size=4)))  # JsonValue
-
-
-def _example(cls: type[Struct], draw: st.DrawFn) -> Struct:
-    hints = typing.get_type_hints(cls)
-    return cls(**{f.name: _example_value(hints[f.name], draw) for f in dataclasses.fields(cls)})
-
-
-@st.composite
-def any_message(draw: st.DrawFn) -> Struct:
-    return _example(draw(st.sampled_from(MESSAGE_TYPES)), draw)
+from tests.support.message_strategies import any_message, json_like
 
 
 @settings(max_examples=300, deadline=None)
@@ -79,13 +41,6 @@ def test_random_bytes_never_raise_anything_but_decode_error(cls: type[Struct], p
         decode(cls, payload, key="drivesim/x/k")
     except DecodeError as exc:
         assert cls.versioned_name() in str(exc) and "drivesim/x/k" in str(exc)
-
-
-json_like = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=5),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=5), inner, max_size=4),
-    max_leaves=20,
-)
 
 
 @settings(max_examples=500, deadline=None)

@@ -14,6 +14,14 @@ JSON Schema used by the recorder's MCAP channels and by the docs. Supported fiel
 
 Decoding never trusts the payload: every problem raises :class:`DecodeError` naming the key and
 the field, and a service counts and drops it.
+
+Two decoders, one contract. The reference decoder (msgpack, then the checks compiled from the
+annotations) defines what is valid and what every error says. Types whose fields msgspec can
+check exactly as the reference does (numbers, strings, enums, nested structs, fixed tuples,
+lists and maps of those) are first decoded by msgspec, in C, at a fifth of the cost; that is the
+frame path. Anything msgspec refuses, and any non-finite float it let through, goes to the
+reference, which raises the error (tests/test_codec_agreement.py holds the two to the same
+answers). Encoding is the same: msgspec for those types, byte for byte what msgpack writes.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
+import msgspec
 
 # A free-form value (parameters, control arguments). Checked for finite floats only.
 JsonValue = typing.NewType("JsonValue", object)
@@ -128,6 +137,9 @@ class _Compiled:
                 self.required.append(f.name)
         self.field_names = frozenset(name for name, _, _ in self.fields)
         self.from_map, self.to_map = _generate_codecs(cls, hints, self.fields)
+        self.fast = all(_fast_checkable(hints[f.name]) for f in dataclasses.fields(cls))  # type: ignore[arg-type]
+        self.fast_decoder: msgspec.msgpack.Decoder[Any] | None = msgspec.msgpack.Decoder(cls) if self.fast else None
+        self.all_finite = _generate_finite_check(cls) if self.fast else None
 
 
 _MISSING = object()
@@ -184,6 +196,61 @@ def _generate_codecs(
     src = "\n".join(dec) + "\n\ndef to_map(self):\n    return {" + ", ".join(enc) + "}\n"
     exec(compile(src, f"<codec {cls.__qualname__}>", "exec"), env)
     return env["from_map"], env["to_map"]
+
+
+_FAST_SCALARS = (int, bool, str)
+
+
+def _fast_checkable(tp: Any) -> bool:
+    """Whether msgspec, plus a finiteness check on float fields, accepts exactly what the reference does.
+
+    Floats inside lists and maps are left out (the finiteness check covers named fields only), and
+    so are free-form values (msgspec would accept extension types the reference refuses).
+    """
+    if tp is float or tp in _FAST_SCALARS:
+        return True
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return all(type(m.value) is str for m in tp)
+    if isinstance(tp, type) and issubclass(tp, Struct):
+        return tp._spec().fast
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return len(inner) == 1 and (inner[0] is float or inner[0] in _FAST_SCALARS)
+    if origin is tuple:
+        return Ellipsis not in args and all(a is float or a in _FAST_SCALARS for a in args)
+    if origin is list:
+        return args[0] in _FAST_SCALARS
+    if origin is dict:
+        return args[0] is str and args[1] in _FAST_SCALARS
+    return False
+
+
+def _float_terms(cls: type[Struct], prefix: str) -> list[str]:
+    """Expressions that are 0.0 for a finite float field and nan otherwise (inf * 0 and nan * 0 are nan)."""
+    terms = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        tp, ref = hints[f.name], f"{prefix}.{f.name}"
+        if tp is float:
+            terms.append(f"{ref} * 0.0")
+        elif isinstance(tp, type) and issubclass(tp, Struct):
+            terms.extend(_float_terms(tp, ref))
+        elif typing.get_origin(tp) is tuple:
+            terms.extend(f"{ref}[{i}] * 0.0" for i, a in enumerate(typing.get_args(tp)) if a is float)
+        elif typing.get_origin(tp) in (typing.Union, types.UnionType) and float in typing.get_args(tp):
+            terms.append(f"(0.0 if {ref} is None else {ref} * 0.0)")
+    return terms
+
+
+def _generate_finite_check(cls: type[Struct]) -> Callable[[Any], bool]:
+    terms = _float_terms(cls, "o")
+    src = f"def all_finite(o):\n    return ({' + '.join(terms) or '0.0'}) == 0.0\n"
+    env: dict[str, Any] = {}
+    exec(compile(src, f"<finite {cls.__qualname__}>", "exec"), env)
+    result: Callable[[Any], bool] = env["all_finite"]
+    return result
 
 
 def _compile_type(tp: Any) -> tuple[Checker, dict[str, Any]]:
@@ -374,12 +441,46 @@ class Message(Struct):
     seq: int = dataclasses.field(default=0, metadata={"doc": "per-publisher sequence number, from 0"})
 
 
+def _plain_float(value: Any) -> Any:
+    # numpy's float64 is a float, which msgpack writes as one; msgspec asks.
+    if isinstance(value, float):
+        return float(value)
+    raise NotImplementedError(type(value).__name__)
+
+
+_FAST_ENCODER = msgspec.msgpack.Encoder(enc_hook=_plain_float)
+
+
 def encode(msg: Struct) -> bytes:
+    if msg._spec().fast:
+        try:
+            return _FAST_ENCODER.encode(msg)
+        except Exception:  # msgspec refuses a value msgpack may take; the reference decides
+            pass
+    return encode_reference(msg)
+
+
+def encode_reference(msg: Struct) -> bytes:
+    """What :func:`encode` must write: the message's map, packed by msgpack."""
     return msgpack.packb(msg.to_map(), use_bin_type=True)
 
 
 def decode(cls: type[S], payload: bytes | bytearray | memoryview, key: str = "") -> S:
     """Decode and validate. Raises :class:`DecodeError` for anything that is not a valid ``cls``."""
+    spec = cls._spec()
+    if spec.fast_decoder is not None:
+        try:
+            msg: S = spec.fast_decoder.decode(payload)
+        except Exception:  # not valid for msgspec: the reference says why (or, by its rules, accepts)
+            pass
+        else:
+            if spec.all_finite(msg):  # type: ignore[misc]
+                return msg
+    return decode_reference(cls, payload, key)
+
+
+def decode_reference(cls: type[S], payload: bytes | bytearray | memoryview, key: str = "") -> S:
+    """The decoder that defines what is valid; :func:`decode` gives the same answer, faster."""
     try:
         raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types for garbage
