@@ -62,8 +62,9 @@ class Input:
     ``latest``: only the newest message matters (state, setpoints); ``queue``: every message, in
     order (events, answers). ``trigger``: its arrival wakes the core at once (otherwise the core
     runs on its own deadlines and reads the newest value when it does). ``pull``: nothing in
-    this process runs when a message arrives; the shell fetches and decodes what waits each time
-    the core steps (for inputs far faster than the core reads them; see ``bus.Subscriber``).
+    this process runs when a message arrives; what waits is fetched and decoded when the core
+    looks at the input (``inbox.fresh``/``latest``/``queued``), so an input the core reads
+    rarely, or after its outputs, costs nothing on arrival (see ``bus.Subscriber``).
     """
 
     topic: str
@@ -110,13 +111,33 @@ class CallResult:
 
 
 class Inbox:
-    """What a core sees of its inputs at one step."""
+    """What a core sees of its inputs at one step.
+
+    A pull input (:meth:`attach_pull`) is taken from its subscriber when the core asks for it,
+    not before the step: "fresh" then means "arrived since the core last looked".
+    """
 
     def __init__(self) -> None:
         self._latest: dict[str, Received[Any]] = {}
         self._fresh: dict[str, Received[Any]] = {}
         self._queued: dict[str, list[Received[Any]]] = {}
         self._call_results: list[CallResult] = []
+        self._pull: dict[str, Subscriber[Any]] = {}
+
+    def attach_pull(self, name: str, sub: Subscriber[Any]) -> None:
+        """Take ``name`` from ``sub`` on access (the shell does this for ``Input(pull=True)``)."""
+        self._pull[name] = sub
+
+    def _take(self, name: str) -> None:
+        sub = self._pull.get(name)
+        if sub is None:
+            return
+        if sub.mode == "latest":
+            item = sub.take_latest()
+            if item is not None:
+                self.put_latest(name, item)
+        else:
+            self.put_queued(name, sub.drain())
 
     # Filled by the shell (or a test / replay) before each step.
     def put_latest(self, name: str, item: Received[Any]) -> None:
@@ -130,13 +151,16 @@ class Inbox:
 
     def fresh(self, name: str) -> Received[Any] | None:
         """The newest message if it arrived since the previous step."""
+        self._take(name)
         return self._fresh.get(name)
 
     def latest(self, name: str) -> Received[Any] | None:
         """The newest message ever received on that input (None before the first)."""
+        self._take(name)
         return self._latest.get(name)
 
     def queued(self, name: str) -> list[Received[Any]]:
+        self._take(name)
         return self._queued.get(name, [])
 
     def put_call_results(self, results: list[CallResult]) -> None:
@@ -276,6 +300,8 @@ class ServiceShell:
                 **spec.values,
             )
             self._has_triggers |= spec.trigger
+            if spec.pull:
+                self.inbox.attach_pull(name, self._subs[name])
         for name, out in self.core.outputs().items():
             if out.own_thread:
                 self._pubs[name] = self._background[name] = self.bus.background_publisher(out.topic, **out.values)
@@ -443,6 +469,8 @@ class ServiceShell:
 
     def _fill_inbox(self) -> None:
         for name, sub in self._subs.items():
+            if sub.pull:
+                continue  # taken when the core looks at it
             if sub.mode == "latest":
                 item = sub.take_latest()
                 if item is not None:

@@ -6,10 +6,23 @@ router and sessions; a callback subscriber on the same key tells when the sample
 
 from __future__ import annotations
 
+import threading
+import typing
+
 import pytest
 
-from drivesim.common.messages import PlatformEvent, PlatformMode
-from drivesim.common.runtime import Input, wait_until
+from drivesim.common.bus import Bus
+from drivesim.common.clock import SystemClock
+from drivesim.common.config import Params
+from drivesim.common.messages import (
+    ControlRequest,
+    Message,
+    PhysicsEvent,
+    PhysicsEventKind,
+    PlatformEvent,
+    PlatformMode,
+)
+from drivesim.common.runtime import Core, Inbox, Input, ServiceShell, wait_until
 from tests.conftest import Rig
 
 
@@ -64,3 +77,56 @@ def test_pull_runs_nothing_on_arrival_so_it_cannot_trigger_or_call_back(rig: Rig
         Input("vehicle_state", trigger=True, pull=True)
     with rig.client() as bus, pytest.raises(ValueError, match="no on_message"):
         bus.subscriber("platform_events", "latest", pull=True, on_message=lambda _item: None)
+
+
+class LooksWhenAsked(Core):
+    """Steps on every physics event but looks at its pull input only in a control operation."""
+
+    service = "looker"
+
+    def __init__(self, params: Params) -> None:
+        super().__init__(params)
+        self.steps = 0
+        self._inbox: Inbox | None = None
+
+    def inputs(self) -> dict[str, Input]:
+        return {
+            "tick": Input("physics_events", mode="queue", trigger=True),
+            "seat": Input("platform_events", mode="latest", pull=True),
+        }
+
+    def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
+        self.steps += 1
+        self._inbox = inbox
+        return []
+
+    def control(self, op: str, args: dict[str, typing.Any], now_ns: int) -> dict[str, typing.Any]:
+        assert self._inbox is not None
+        item = self._inbox.latest("seat")
+        return {"detail": item.msg.detail if item is not None else None}
+
+
+def test_the_shell_takes_a_pull_input_only_when_the_core_looks_at_it(rig: Rig) -> None:
+    core = LooksWhenAsked(Params())
+    with Bus.open(rig.cfg, "peer") as service_bus, rig.client() as bus:
+        shell = ServiceShell(core, service_bus, SystemClock())
+        ready = threading.Event()
+        thread = threading.Thread(target=shell.run, kwargs={"ready": ready.set})
+        thread.start()
+        try:
+            assert ready.wait(10.0)
+            witness = bus.subscriber("platform_events", "queue")
+            seat, ticks = bus.publisher("platform_events"), bus.publisher("physics_events")
+            tick = PhysicsEvent(kind=PhysicsEventKind.LAP, sim_time=0.0, lap=1)
+            for n in range(20):
+                seat.put(event(n))
+                ticks.put(tick)
+            assert wait_until(lambda: witness.received >= 20 and core.steps >= 20, 10.0), (witness.received, core.steps)
+            pulled = shell._subs["seat"]
+            assert pulled.received == 0  # twenty steps, and the input was never decoded
+            reply = bus.query("control", ControlRequest(op="look"), service="looker", instance="main").replies
+            assert reply and reply[0][1].ok and reply[0][1].result == {"detail": "19"}
+            assert pulled.received == 1  # only the newest, once, when the core looked
+        finally:
+            shell.request_stop()
+            thread.join(10.0)

@@ -106,7 +106,8 @@ class CueingService(Core):
         self.recent = collections.deque[VehicleState](maxlen=HISTORY_FRAMES)
         self.algo = self._build()
         self.primed = False
-        self.delivered: Pose | None = None
+        # The inbox of the last step: a control operation reads the platform input from it too.
+        self._inbox: Inbox | None = None
         self.last_pose = Pose(pitch=0.0, roll=0.0, yaw=0.0)
         self.last_frame: int | None = None
         self.frames = 0
@@ -124,11 +125,20 @@ class CueingService(Core):
     def inputs(self) -> dict[str, Input]:
         return {
             "state": Input("vehicle_state", mode="latest", trigger=True),
-            "platform": Input("platform_state", mode="latest"),
+            # The delivered pose matters only when priming: taken then (pull), not decoded at
+            # every platform tick while the next frame's state may be arriving.
+            "platform": Input("platform_state", mode="latest", pull=True),
         }
 
     def outputs(self) -> dict[str, Output]:
         return {"command": Output("platform_command", {"instance": self.instance})}
+
+    def delivered(self) -> Pose | None:
+        """The pose the platform last reported delivering (None: no platform state yet)."""
+        item = self._inbox.latest("platform") if self._inbox is not None else None
+        if item is None or not isinstance(item.msg, PlatformState):
+            return None
+        return item.msg.delivered
 
     def prime(self, pose: Pose, source: str) -> None:
         self.algo.prime(list(self.recent), pose)
@@ -138,9 +148,7 @@ class CueingService(Core):
         self.counters.add("primes")
 
     def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
-        platform = inbox.fresh("platform")
-        if platform is not None and isinstance(platform.msg, PlatformState):
-            self.delivered = platform.msg.delivered
+        self._inbox = inbox
         item = inbox.fresh("state")
         if item is None:
             return []
@@ -150,7 +158,8 @@ class CueingService(Core):
             return []
         if not self.primed:
             self.recent.append(state)
-            self.prime(self.delivered or self.last_pose, "delivered" if self.delivered else "last command")
+            delivered = self.delivered()
+            self.prime(delivered or self.last_pose, "delivered" if delivered else "last command")
         pose = self.algo.step(state, dt)
         if not _finite(pose):
             # A plugin bug must not reach the motors: hold the last pose and start over from it.
@@ -201,8 +210,8 @@ class CueingService(Core):
         if op == "prime":
             if "pose" in args:
                 pose, source = _pose_from_args(args["pose"]), "given"
-            elif self.delivered is not None:
-                pose, source = self.delivered, "delivered"
+            elif (delivered := self.delivered()) is not None:
+                pose, source = delivered, "delivered"
             else:
                 raise ControlError("no platform_state received yet; give pose={pitch, roll, yaw}")
             self.prime(pose, source)

@@ -193,7 +193,9 @@ class PlatformService(Core):
     def inputs(self) -> dict[str, Input]:
         return {
             "commands": Input("platform_command", mode="queue", trigger=True),
-            "vehicle": Input("vehicle_state", mode="latest"),
+            # Only the newest frame number, for failover: read after the write (pull), so the
+            # state that wakes cueing for this frame does not also wake this process.
+            "vehicle": Input("vehicle_state", mode="latest", pull=True),
         }
 
     def outputs(self) -> dict[str, Output]:
@@ -246,9 +248,6 @@ class PlatformService(Core):
 
     def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
         assert self.core is not None
-        vehicle = inbox.latest("vehicle")
-        if vehicle is not None:
-            self._latest_physics_frame = max(self._latest_physics_frame, vehicle.msg.frame)
         self._now_ns = now_ns
         for item in inbox.queued("commands"):
             msg: PlatformCommand = item.msg
@@ -268,11 +267,19 @@ class PlatformService(Core):
         if command is None and now_ns < self._next_tick and self.core.mode in _FOLLOWING:
             # A command that must wait for its write slot (or a faster stream than the seat is
             # written at): kept, and nothing else to do until the slot or the next own tick.
+            self._note_physics_frame(inbox)
             return []
         out = self._tick(now_ns, command)
         if now_ns >= self._next_tick:
             self._next_tick = now_ns + self._tick_ns
+        self._note_physics_frame(inbox)
         return out
+
+    def _note_physics_frame(self, inbox: Inbox) -> None:
+        # After the write: the next step's failover check sees physics at most one step older.
+        vehicle = inbox.latest("vehicle")
+        if vehicle is not None:
+            self._latest_physics_frame = max(self._latest_physics_frame, vehicle.msg.frame)
 
     def alive_changed(self, service: str, instance: str, alive: bool, now_ns: int) -> None:
         if service != "cueing":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import weakref
 from typing import Any
 
 import pytest
@@ -25,13 +26,20 @@ def make(instance: str = "study", **params: Any) -> CueingService:
     return CueingService(CueingParams.from_mapping(params), instance)
 
 
+# One inbox per core for its whole life, cleared after each step: what the shell does.
+_INBOXES: weakref.WeakKeyDictionary[CueingService, Inbox] = weakref.WeakKeyDictionary()
+
+
 def feed(core: CueingService, state: VehicleState | None, platform: PlatformState | None = None) -> list[Any]:
-    inbox = Inbox()
+    inbox = _INBOXES.setdefault(core, Inbox())
     if state is not None:
         inbox.put_latest("state", Received(state, "drivesim/t/physics/state", 0, 0))
     if platform is not None:
         inbox.put_latest("platform", Received(platform, "drivesim/t/platform/state", 0, 0))
-    return [msg for _name, msg in core.step(0, inbox)]
+    try:
+        return [msg for _name, msg in core.step(0, inbox)]
+    finally:
+        inbox.clear_step()
 
 
 def test_one_command_per_frame_with_that_frames_id_instance_and_term() -> None:
