@@ -387,6 +387,14 @@ class Publisher(Generic[M]):
         self._z.put(encode(msg))
         self.rate.mark(self._bus.clock.now_ns())
 
+    def matched(self) -> bool:
+        """Whether a subscriber anywhere on the rig is known to this session for this key."""
+        try:
+            status: Any = self._z.matching_status
+            return bool(status.matching)
+        except Exception:  # closed
+            return False
+
     def put_raw(self, payload: bytes) -> None:
         """Put bytes as they are (replay, and tests that attack subscribers)."""
         self._z.put(payload)

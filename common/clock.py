@@ -7,7 +7,9 @@ can drive the same code with a :class:`ManualClock`.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import os
 import sys
 import threading
 import time
@@ -31,6 +33,37 @@ def tighten_timer_slack() -> bool:
         return int(ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)) == 0
     except (OSError, AttributeError):
         return False
+
+
+def use_realtime_priority(priority: int) -> str:
+    """Run this process, every thread of it and every thread started later, FIFO at ``priority``.
+
+    For the services on the frame path (physics, cueing, the platform): at the normal priority a
+    frame waits whenever the scheduler gives its core to anything else on the machine. Every
+    thread already running (Zenoh's, numpy's) is moved, and threads started afterwards inherit
+    it; so does a process it starts (SCHED_RESET_ON_FORK is not used: Linux applies it to new
+    threads as well, which would then run at the normal priority). Linux keeps 5 % of each
+    core for normal tasks even if a real-time one never sleeps. Returns "" when applied,
+    otherwise why not.
+    """
+    if priority <= 0:
+        return "not asked for"
+    if not hasattr(os, "sched_setscheduler"):
+        return "no real-time scheduling on this system"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        # Threads already running (numpy's BLAS pool starts at import) are moved too.
+        for tid in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ():
+            with contextlib.suppress(ProcessLookupError):
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        return (
+            "not permitted for this user (run as root, set LimitRTPRIO= in the systemd unit, "
+            "or give the user an rtprio limit in /etc/security/limits.conf)"
+        )
+    except OSError as exc:
+        return f"refused by the system: {exc}"
+    return ""
 
 
 class Clock(Protocol):

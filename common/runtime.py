@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 from drivesim.common.bus import BackgroundPublisher, Bus, Counters, Publisher, Received, Subscriber, Waker
-from drivesim.common.clock import Clock, ManualClock
+from drivesim.common.clock import Clock, ManualClock, use_realtime_priority
 from drivesim.common.config import ConfigError, Params
 from drivesim.common.messages import (
     ControlReply,
@@ -183,6 +183,9 @@ class Core:
     service: ClassVar[str] = ""
     params_type: ClassVar[type[Params]] = Params
     watch_services: ClassVar[tuple[str, ...]] = ()  # liveliness of these reaches alive_changed()
+    # SCHED_FIFO priority for a service on the frame path (0: normal scheduling); see
+    # clock.use_realtime_priority. ``drivesim run --no-realtime`` leaves it at normal.
+    realtime_priority: ClassVar[int] = 0
 
     def __init__(self, params: Params, instance: str = "main") -> None:
         self.params = params
@@ -254,8 +257,9 @@ class ServiceShell:
 
     STEP_ERRORS_BEFORE_EXIT = 50  # consecutive failures: the core is broken, let the launcher restart it
 
-    def __init__(self, core: Core, bus: Bus, clock: Clock) -> None:
+    def __init__(self, core: Core, bus: Bus, clock: Clock, realtime: bool = False) -> None:
         self.core = core
+        self._realtime = realtime
         self.bus = bus
         self.clock = clock
         core.clock = clock
@@ -501,14 +505,48 @@ class ServiceShell:
         self._stop.set()
         self.waker.poke()
 
+    def _go_realtime(self) -> None:
+        # Only now, once started: the start-up work (imports done, but the bus's first
+        # exchanges, the first publications) at real-time priority starved the router and the
+        # recorder on two cores, and the recording lost a service's first messages.
+        priority = self.core.realtime_priority if self._realtime else 0
+        if priority <= 0:
+            return
+        why = use_realtime_priority(priority)
+        if why:
+            log.warning("%s: normal priority, not real-time (SCHED_FIFO %d): %s", self.service, priority, why)
+        else:
+            log.info("%s: real-time scheduling, SCHED_FIFO priority %d", self.service, priority)
+
+    RECORDER_MATCH_S = 2.0
+
+    def _await_recorder(self) -> None:
+        """If a recorder runs, wait (a little) until its subscription has reached this session.
+
+        A freshly opened session learns of the subscribers already on the rig a moment after it
+        is up; what it publishes before then is lost to them. The starting parameters and the
+        first frames belong in the recording, so they wait for the recorder, never for long.
+        """
+        if self.service == "recorder":
+            return
+        try:
+            if not any(service == "recorder" for service, _ in self.bus.alive(0.5)):
+                return
+        except Exception:  # no answer about liveliness: start as before
+            return
+        if not wait_until(self._params_pub.matched, self.RECORDER_MATCH_S, interval_s=0.005):
+            log.warning("%s: no word of the recorder's subscription in %.0f s", self.service, self.RECORDER_MATCH_S)
+
     def run(self, ready: Callable[[], None] | None = None) -> int:
         """Run until asked to stop; returns a process exit code."""
         self._declare()
+        self._await_recorder()
         self.publish_params(self.core.params.as_dict(), "config")
         self._publish(self.core.start(self.clock.now_ns()))
         self._send_calls()
         self.lifecycle = Lifecycle.RUNNING
         log.info("%s/%s running on rig %s", self.service, self.instance, self.bus.rig)
+        self._go_realtime()
         if ready:
             ready()
         code = 0
@@ -610,9 +648,10 @@ def build_core(core_cls: type[Core], cfg: Any, instance: str, extra: dict[str, A
     return core_cls(params, check_name(instance, "instance"))
 
 
-def run_core(core: Core, bus: Bus, clock: Clock, ready: Callable[[], None] | None = None) -> int:
+def run_core(core: Core, bus: Bus, clock: Clock, ready: Callable[[], None] | None = None, realtime: bool = True) -> int:
     """Run a core on an open bus in this process until SIGINT/SIGTERM; returns the exit code.
-    ``ready`` is called once everything is declared on the bus and the core runs."""
-    shell = ServiceShell(core, bus, clock)
+    ``ready`` is called once everything is declared on the bus and the core runs. ``realtime``:
+    a frame-path core (``realtime_priority``) runs under SCHED_FIFO once it has started."""
+    shell = ServiceShell(core, bus, clock, realtime=realtime)
     install_stop_signals(shell.request_stop)
     return shell.run(ready)

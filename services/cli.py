@@ -99,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--ready-file", metavar="FILE",
         help="create FILE once the service is on the bus and running (for launchers that start others after it)",
     )  # fmt: skip
+    p.add_argument(
+        "--no-realtime", action="store_true",
+        help="run a frame-path service (physics, cueing, platform) at normal priority instead of SCHED_FIFO",
+    )  # fmt: skip
     rig_options(p)
 
     p = sub.add_parser("router", help="run the rig's Zenoh router alone")
@@ -189,7 +193,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError(unreachable(cfg, exc, core.service)) from None
     ready = (lambda: Path(args.ready_file).touch()) if args.ready_file else None
     with bus:
-        return run_core(core, bus, SystemClock(), ready=ready)
+        return run_core(core, bus, SystemClock(), ready=ready, realtime=not args.no_realtime)
 
 
 def cmd_router(args: argparse.Namespace) -> int:

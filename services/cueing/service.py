@@ -99,6 +99,7 @@ def _finite(pose: Pose) -> bool:
 
 class CueingService(Core):
     service = "cueing"
+    realtime_priority = 10  # on the frame path between physics and the platform
     params_type = CueingParams
 
     def __init__(self, params: Params, instance: str = "main") -> None:

@@ -137,6 +137,7 @@ def vehicle_controls(c: Controls | None) -> VehicleControls:
 
 class PhysicsService(Core):
     service = "physics"
+    realtime_priority = 11  # the frame clock
     params_type = PhysicsParams
 
     def __init__(self, params: Params, instance: str = "main") -> None:

@@ -152,6 +152,7 @@ class _Source:
 
 class PlatformService(Core):
     service = "platform"
+    realtime_priority = 12  # the safety loop: its watchdog and the serial write come first
     params_type = PlatformParams
     watch_services = ("cueing",)
 
