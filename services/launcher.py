@@ -218,26 +218,27 @@ class Launcher:
         if config_path:
             common += ["--config", str(config_path)]
         py = [sys.executable, "-m", "drivesim.services.cli"]
-        self.children: list[Child] = []
-        if profile.router_host == host:
-            self.children.append(Child(None, [*py, "router", *common]))
-        self._ready_dir = Path(tempfile.mkdtemp(prefix="drivesim-up-"))
-        for spec in profile.processes:
-            if spec.host == host:
-                argv = [*py, "run", spec.target, "--instance", spec.instance, *common, *spec.args]
-                if spec.service == "recorder":
-                    argv += ["--ready-file", str(self._ready_file(spec))]
-                self.children.append(Child(spec, argv))
-        if not any(c.spec is not None and c.spec.service == "recorder" for c in self.children):
-            shutil.rmtree(self._ready_dir, ignore_errors=True)  # nothing will be ready here
         check_hosts(profile, cfg)
-        if not self.children:
+        local = [spec for spec in profile.processes if spec.host == host]
+        if not local and profile.router_host != host:
             raise ConfigError(
                 f"profile {profile.name} runs nothing on host {host!r}; its hosts: {', '.join(profile.hosts())} "
                 "(start this machine's part with --host NAME)"
             )
+        self.children: list[Child] = []
+        if profile.router_host == host:
+            self.children.append(Child(None, [*py, "router", *common]))
+        # Where a recorder here says it has subscribed (only made if one runs on this host).
+        recorder_here = any(spec.service == "recorder" for spec in local)
+        self._ready_dir = Path(tempfile.mkdtemp(prefix="drivesim-up-")) if recorder_here else None
+        for spec in local:
+            argv = [*py, "run", spec.target, "--instance", spec.instance, *common, *spec.args]
+            if spec.service == "recorder":
+                argv += ["--ready-file", str(self._ready_file(spec))]
+            self.children.append(Child(spec, argv))
 
     def _ready_file(self, spec: ProcessSpec) -> Path:
+        assert self._ready_dir is not None  # made whenever a recorder runs on this host
         return self._ready_dir / f"{spec.service}-{spec.instance}.ready"
 
     def _start_order(self) -> list[Child]:
@@ -339,7 +340,8 @@ class Launcher:
                 log.warning("%s did not stop in time; killing it", child.name)
                 child.proc.kill()
                 child.proc.wait()
-        shutil.rmtree(self._ready_dir, ignore_errors=True)
+        if self._ready_dir is not None:
+            shutil.rmtree(self._ready_dir, ignore_errors=True)
         log.info("all processes stopped")
 
 

@@ -198,7 +198,9 @@ def _generate_codecs(
     return env["from_map"], env["to_map"]
 
 
-_FAST_SCALARS = (int, bool, str)
+# Scalars msgspec checks exactly as the reference does; floats also need the finiteness check,
+# which covers named fields and fixed tuples only.
+_MSGSPEC_EXACT = (int, bool, str)
 
 
 def _fast_checkable(tp: Any) -> bool:
@@ -207,7 +209,11 @@ def _fast_checkable(tp: Any) -> bool:
     Floats inside lists and maps are left out (the finiteness check covers named fields only), and
     so are free-form values (msgspec would accept extension types the reference refuses).
     """
-    if tp is float or tp in _FAST_SCALARS:
+
+    def scalar(a: Any) -> bool:
+        return a is float or a in _MSGSPEC_EXACT
+
+    if scalar(tp):
         return True
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         return all(type(m.value) is str for m in tp)
@@ -217,13 +223,13 @@ def _fast_checkable(tp: Any) -> bool:
     args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
         inner = [a for a in args if a is not type(None)]
-        return len(inner) == 1 and (inner[0] is float or inner[0] in _FAST_SCALARS)
+        return len(inner) == 1 and scalar(inner[0])
     if origin is tuple:
-        return Ellipsis not in args and all(a is float or a in _FAST_SCALARS for a in args)
+        return Ellipsis not in args and all(scalar(a) for a in args)
     if origin is list:
-        return args[0] in _FAST_SCALARS
+        return args[0] in _MSGSPEC_EXACT
     if origin is dict:
-        return args[0] is str and args[1] in _FAST_SCALARS
+        return args[0] is str and args[1] in _MSGSPEC_EXACT
     return False
 
 
