@@ -34,9 +34,6 @@ from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
 
-import numpy as np
-from filterpy.kalman import KalmanFilter
-
 from drivesim.common.messages import PlatformMode as Mode  # the modes, defined once with the wire type
 from drivesim.services.platform import smc3
 from drivesim.services.platform.envelope import (
@@ -233,50 +230,86 @@ class CoreOutput:
     transitions: tuple[Transition, ...]  # since the previous step
 
 
-def _inverse_1x1(s: np.ndarray) -> np.ndarray:
-    """The inverse of a 1×1 matrix (the innovation covariance of one scalar measurement)."""
-    return 1.0 / s
+# The motor-feedback filter's model, in read-back counts: constant velocity, white-noise
+# acceleration of variance FEEDBACK_ACCEL_VAR (counts/s²)², 4-count quantisation on the reading.
+FEEDBACK_ACCEL_VAR = 1e8
+FEEDBACK_MEASUREMENT_VAR = 2.0  # the quantisation's 4²/12 plus a little noise
+FEEDBACK_INITIAL_VAR = (16.0, 1e4)  # position (counts²), velocity ((counts/s)²)
 
 
 class _MotorFeedback:
-    """Constant-velocity Kalman filter on one motor's 8-bit read-back (counts)."""
+    """Constant-velocity Kalman filter on one motor's 8-bit read-back (counts).
 
-    __slots__ = ("firmware_target", "kf", "last_ns", "mismatch_since_ns", "track_since_ns")
+    The textbook predict and update (Joseph form) written out for two states and one scalar
+    reading: it runs in the safety loop, where filterpy's matrix version cost about 0.26 ms per
+    update after the loop had idled one period (numpy on 2×2 arrays), three per feedback reply,
+    and held the loop while a command waited. ``tests/platform/test_motor_feedback.py`` holds
+    it to filterpy's ``KalmanFilter`` with the same model.
+    """
+
+    __slots__ = (
+        "firmware_target",
+        "last_ns",
+        "mismatch_since_ns",
+        "p00",
+        "p01",
+        "p10",
+        "p11",
+        "track_since_ns",
+        "x0",
+        "x1",
+    )
 
     def __init__(self) -> None:
-        self.kf: KalmanFilter | None = None
         self.last_ns: int | None = None
         self.firmware_target: int | None = None
         self.track_since_ns: int | None = None
         self.mismatch_since_ns: int | None = None
+        self.x0 = self.x1 = 0.0  # position (counts), velocity (counts/s)
+        self.p00 = self.p01 = self.p10 = self.p11 = 0.0  # covariance, row by row
 
     def update(self, now_ns: int, counts: float) -> None:
-        if self.kf is None or self.last_ns is None:
-            kf = KalmanFilter(dim_x=2, dim_z=1)
-            kf.x = np.array([[counts], [0.0]])
-            kf.P = np.diag([16.0, 1e4])
-            kf.H = np.array([[1.0, 0.0]])
-            kf.R = np.array([[2.0]])  # 4-count quantisation (var 4²/12) plus a little noise
-            kf.inv = _inverse_1x1  # filterpy's documented hook; its default, np.linalg.inv, was a third of an update
-            self.kf = kf
-        else:
-            dt = min(1.0, max(1e-4, (now_ns - self.last_ns) / NS_PER_S))
-            kf = self.kf
-            kf.F = np.array([[1.0, dt], [0.0, 1.0]])
-            # filterpy's Q_discrete_white_noise(dim=2, dt, var=1e8), written out: the library
-            # builds it through scipy's block_diag, three times the cost of the whole update.
-            kf.Q = np.array([[0.25 * dt**4, 0.5 * dt**3], [0.5 * dt**3, dt**2]]) * 1e8
-            kf.predict()
-            kf.update(np.array([[counts]]))
+        if self.last_ns is None:
+            self.x0, self.x1 = counts, 0.0
+            self.p00, self.p11 = FEEDBACK_INITIAL_VAR
+            self.p01 = self.p10 = 0.0
+            self.last_ns = now_ns
+            return
+        dt = min(1.0, max(1e-4, (now_ns - self.last_ns) / NS_PER_S))
         self.last_ns = now_ns
+        # Predict: x = F x, P = F P Fᵀ + Q with F = [[1, dt], [0, 1]] and the discrete white-noise Q.
+        x0 = self.x0 + dt * self.x1
+        x1 = self.x1
+        a = self.p00 + dt * self.p10  # F P
+        b = self.p01 + dt * self.p11
+        c, d = self.p10, self.p11
+        q = FEEDBACK_ACCEL_VAR
+        p00 = a + dt * b + 0.25 * dt**4 * q
+        p01 = b + 0.5 * dt**3 * q
+        p10 = c + dt * d + 0.5 * dt**3 * q
+        p11 = d + dt**2 * q
+        # Update with the reading z = x0 + noise: K = P Hᵀ / S, P = (I − K H) P (I − K H)ᵀ + K R Kᵀ.
+        r = FEEDBACK_MEASUREMENT_VAR
+        si = 1.0 / (p00 + r)
+        k0, k1 = p00 * si, p10 * si
+        y = counts - x0
+        self.x0 = x0 + k0 * y
+        self.x1 = x1 + k1 * y
+        m = 1.0 - k0
+        a00, a01 = m * p00, m * p01  # (I − K H) P
+        a10, a11 = p10 - k1 * p00, p11 - k1 * p01
+        self.p00 = a00 * m + k0 * r * k0
+        self.p01 = a01 - a00 * k1 + k0 * r * k1
+        self.p10 = a10 * m + k1 * r * k0
+        self.p11 = a11 - a10 * k1 + k1 * r * k1
 
     @property
     def position(self) -> float | None:
-        return None if self.kf is None else float(self.kf.x[0, 0])
+        return None if self.last_ns is None else self.x0
 
     @property
     def velocity(self) -> float | None:
-        return None if self.kf is None else float(self.kf.x[1, 0])
+        return None if self.last_ns is None else self.x1
 
 
 class PlatformCore:

@@ -24,8 +24,8 @@ from typing import Any
 from tests.replay.stack import PLATFORM_STATE, Record
 
 # key → field path → absolute tolerance. The delivered pose comes out of the platform's Kalman
-# filter on the motor read-back (filterpy, i.e. numpy matrix products), whose last bits may depend
-# on the BLAS build and CPU; 1e-9 rad is 6e-8 degrees.
+# filter on the motor read-back, whose last bits may depend on the platform's libm (its dt**n) and
+# differ from the reference's (recorded when filterpy ran the filter); 1e-9 rad is 6e-8 degrees.
 TOLERANCES: dict[str, dict[str, float]] = {
     PLATFORM_STATE: {"delivered.pitch": 1e-9, "delivered.roll": 1e-9, "delivered.yaw": 1e-9},
 }
