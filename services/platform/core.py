@@ -226,7 +226,6 @@ class PlatformState:
 @dataclass(frozen=True, slots=True)
 class CoreOutput:
     serial: bytes | None  # write all of it in one call, or nothing
-    state: PlatformState
     transitions: tuple[Transition, ...]  # since the previous step
 
 
@@ -485,7 +484,7 @@ class PlatformCore:
 
         transitions = tuple(self._transitions)
         self._transitions.clear()
-        return CoreOutput(bytes(out) if out else None, self._state(now_ns), transitions)
+        return CoreOutput(bytes(out) if out else None, transitions)
 
     # -- internals ------------------------------------------------------------------------------
 
@@ -658,7 +657,8 @@ class PlatformCore:
             return None
         return counts_to_pose((positions[0], positions[1], positions[2]), self.kinematics)
 
-    def _state(self, now_ns: int) -> PlatformState:
+    def snapshot(self, now_ns: int) -> PlatformState:
+        """The core's state now (built on request: most of the loop's ticks publish none)."""
         fbs = self._feedback
         return PlatformState(
             time_ns=now_ns,

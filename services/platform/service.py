@@ -333,6 +333,8 @@ class PlatformService(Core):
             log.warning("local e-stop (SIGUSR1)")
         self._service_link(now_ns)
         result = core.step(now_ns, command)
+        # The state as this step left it (before the feedback read below), only if it may go out.
+        state = core.snapshot(now_ns) if command is not None or result.serial or now_ns >= self._next_state_ns else None
         wrote_target = core.frames_sent != sent_before
         if wrote_target:
             self._next_write_ns = now_ns + self._frame_ns
@@ -355,8 +357,8 @@ class PlatformService(Core):
         if data:
             core.feed_serial(now_ns, data)
         out = self._drain_transitions(result)
-        if command is not None or write_ns or now_ns >= self._next_state_ns:
-            out.append(("state", self._state_msg(result.state, command, write_ns, command_frame)))
+        if state is not None and (command is not None or write_ns or now_ns >= self._next_state_ns):
+            out.append(("state", self._state_msg(state, command, write_ns, command_frame)))
             self._next_state_ns = now_ns + self._state_period_ns
         return out
 
