@@ -631,8 +631,16 @@ class PlatformCore:
         else:
             fb.track_since_ns = None
         # The read-back target (8 bit) must match something we sent recently: no checksum on the wire.
-        recent = [c[index] for t, c in self._sent_history if now_ns - t <= 200_000_000]
-        if recent and all(abs(reply.target_counts - c) > cfg.target_mismatch_counts for c in recent):
+        # Newest first, stopping at the first match (usually the last frame or the one before).
+        sent_recently = matched = False
+        for t, c in reversed(self._sent_history):
+            if now_ns - t > 200_000_000:
+                break  # appended in time order: the rest is older still
+            sent_recently = True
+            if abs(reply.target_counts - c[index]) <= cfg.target_mismatch_counts:
+                matched = True
+                break
+        if sent_recently and not matched:
             if fb.mismatch_since_ns is None:
                 fb.mismatch_since_ns = now_ns
             elif now_ns - fb.mismatch_since_ns > cfg.target_mismatch_time_s * NS_PER_S:

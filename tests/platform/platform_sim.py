@@ -27,11 +27,20 @@ class IdealPlant:
     targets: dict[str, int] = field(default_factory=lambda: {"A": 512, "B": 512, "C": 512})
     stuck: set[str] = field(default_factory=set)
     connected: bool = True
+    # What the firmware reports holding: the target of `report_lag` frames ago, plus an offset per
+    # channel (a lagging controller; one that holds something we never sent).
+    report_lag: int = 0
+    target_offset: dict[str, int] = field(default_factory=dict)
     frames: list[tuple[int, tuple[int, int, int]]] = field(default_factory=list)
     last_ns: int = 0
 
     def __post_init__(self) -> None:
         self.targets = {c: round(p) for c, p in self.positions.items()}
+        self.target_history: list[dict[str, int]] = [dict(self.targets)]
+
+    def reported_target(self, channel: str) -> int:
+        held = self.target_history[max(0, len(self.target_history) - 1 - self.report_lag)]
+        return held[channel] + self.target_offset.get(channel, 0)
 
     def apply(self, now_ns: int, out: CoreOutput) -> None:
         dt = (now_ns - self.last_ns) / 1e9
@@ -46,13 +55,14 @@ class IdealPlant:
         if decoded:
             for ch, v in decoded:
                 self.targets[ch] = v
+            self.target_history.append(dict(self.targets))
             by_channel = dict(decoded)
             kin = self.core.kinematics
             self.frames.append((now_ns, tuple(by_channel[m.channel] for m in kin.motors)))
         replies = b""
         if smc3.FEEDBACK_POLL in out.serial:
             replies += b"".join(
-                smc3.encode_position_reply(i + 1, round(self.positions[c]), self.targets[c])
+                smc3.encode_position_reply(i + 1, round(self.positions[c]), self.reported_target(c))
                 for i, c in enumerate("ABC")
             )
         if smc3.STATUS_POLL in out.serial:

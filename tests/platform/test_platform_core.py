@@ -89,6 +89,33 @@ def test_disarm_parks_at_normal_rate():
     check_frames(rig.plant.frames[start + 25 :], CFG.limits, CFG.kinematics, rate_deg_s=3.0, accel_deg_s2=10.0)
 
 
+def test_a_firmware_target_never_sent_is_a_fault():
+    # No checksum on the wire: a read-back target that matches nothing sent in the last 200 ms
+    # means the controller holds a corrupted or misrouted frame.
+    rig = Rig()
+    rig.engage(sine())
+    rig.run(1.0, sine())
+    assert rig.core.mode is Mode.ACTIVE
+    rig.plant.target_offset["B"] = 16 * 4  # 16 read-back steps of 4 counts: beyond the 12 allowed
+    start = rig.now
+    rig.run(1.0, sine())
+    assert rig.core.mode is Mode.FAULT
+    fault = next(t for t in rig.transitions if t.new is Mode.FAULT)
+    assert fault.reason is Reason.TARGET_MISMATCH and "motor B" in fault.detail
+    waited_s = (fault.time_ns - start) / 1e9
+    assert CFG.target_mismatch_time_s < waited_s <= CFG.target_mismatch_time_s + 3 * CFG.feedback_poll_period_s
+
+
+def test_a_firmware_still_holding_a_recent_frame_is_no_fault():
+    # A controller a few frames behind holds a target we did send, if not the newest.
+    rig = Rig()
+    rig.plant.report_lag = 12  # ≈ 60 ms of frames behind
+    rig.engage(sine())
+    rig.run(3.0, sine(6.0, 0.5))
+    assert rig.core.mode is Mode.ACTIVE
+    assert not any(t.reason is Reason.TARGET_MISMATCH for t in rig.transitions)
+
+
 def test_stuck_motor_is_a_tracking_error_fault_that_latches():
     rig = Rig()
     rig.engage(sine())
