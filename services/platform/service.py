@@ -333,8 +333,6 @@ class PlatformService(Core):
             log.warning("local e-stop (SIGUSR1)")
         self._service_link(now_ns)
         result = core.step(now_ns, command)
-        # The state as this step left it (before the feedback read below), only if it may go out.
-        state = core.snapshot(now_ns) if command is not None or result.serial or now_ns >= self._next_state_ns else None
         wrote_target = core.frames_sent != sent_before
         if wrote_target:
             self._next_write_ns = now_ns + self._frame_ns
@@ -351,8 +349,10 @@ class PlatformService(Core):
                     self._arrival_to_write_ns.append(time.monotonic_ns() - command.stamp_ns)
             else:
                 self._lost_link(now_ns)
-        # Feedback after the write: its Kalman filters cost more than the write itself, and
-        # they watch the motors; they never shape the command going out.
+        # The state as this step and its write left it (before the feedback read below), built
+        # only if it may go out, and after the bytes: it is not on the command's path.
+        state = core.snapshot(now_ns) if command is not None or result.serial or now_ns >= self._next_state_ns else None
+        # Feedback after the write: it watches the motors and never shapes the command going out.
         data = self.link.read() if self.link.is_open else b""
         if data:
             core.feed_serial(now_ns, data)
