@@ -93,8 +93,9 @@ def test_two_host_stack_runs_across_the_link(multirig: MultiRig) -> None:
     multirig.up("box", "two-host")
     with multirig.client("operator") as op:
         wait_link(op)
-        alive = set(op.alive())
-        assert {("physics", "main"), ("cueing", "study"), ("platform", "main"), ("emulator", "main")} <= alive
+        # The box's platform may report its link before the PC's launcher has started the rest.
+        want = {("physics", "main"), ("cueing", "study"), ("platform", "main"), ("emulator", "main")}
+        assert wait_until(lambda: want <= set(op.alive()), 30.0, interval_s=0.2), want - set(op.alive())
         frames = FrameArrivals(op)
         try:
             arm(op)
