@@ -350,14 +350,15 @@ class PlatformService(Core):
             else:
                 self._lost_link(now_ns)
         # The state as this step and its write left it (before the feedback read below), built
-        # only if it may go out, and after the bytes: it is not on the command's path.
-        state = core.snapshot(now_ns) if command is not None or result.serial or now_ns >= self._next_state_ns else None
+        # only when it goes out, and after the bytes: it is not on the command's path.
+        publish = command is not None or write_ns != 0 or now_ns >= self._next_state_ns
+        state = core.snapshot(now_ns) if publish else None
         # Feedback after the write: it watches the motors and never shapes the command going out.
         data = self.link.read() if self.link.is_open else b""
         if data:
             core.feed_serial(now_ns, data)
         out = self._drain_transitions(result)
-        if state is not None and (command is not None or write_ns or now_ns >= self._next_state_ns):
+        if state is not None:
             out.append(("state", self._state_msg(state, command, write_ns, command_frame)))
             self._next_state_ns = now_ns + self._state_period_ns
         return out
