@@ -19,12 +19,24 @@ Modes and transitions (every one recorded with a :class:`Reason`)::
     SOFT_START | ACTIVE --disarm (≤ 3°/s) | watchdog 100 ms (≤ 10°/s)--> PARKING --> PARKED
     PARKED --arm--> ARMING
     any --estop--> ESTOP;  any but ESTOP --fault--> FAULT;  ESTOP | FAULT --reset--> SILENT
+    ESTOP | FAULT --park (operator, ≤ 3°/s from the measured pose)--> PARKING --> ESTOP | FAULT
+    SOFT_START | ACTIVE --feedback lost | internal error--> PARKING (≤ 10°/s, open loop) --> FAULT
 
-SILENT, ARMING and PARKED send no target frames (only read-back polls and the version query); the
-firmware holds whatever it had. SOFT_START starts from the measured position and closes in on the
-command stream at ≤ 3°/s. FAULT and ESTOP stop in a controlled way (the limiter brakes to rest
-where its braking path ends, jerk-limited, and holds), then go quiet. Faults and estop latch:
-reset, then arm again, and soft start again.
+While the seat is not being moved (SILENT, ARMING, PARKED, and FAULT or ESTOP once the stop has
+come to rest) the firmware's target must be where the seat is: whatever it holds is where the seat
+goes when its motors can move again (motor power back, a stuck motor freed, the drive to
+mid-travel after a controller reset). So when the read-back shows the firmware holding something
+else, the core sends the measured position as the target (and nothing otherwise). A motor that is
+far from its target and not closing on it (lost motor power, a tripped driver, a jam) latches
+FAULT within 200 ms and is held where it stands from then on. SOFT_START starts from the measured
+position and closes in on the command stream at ≤ 3°/s. ESTOP and the other FAULTs stop in a
+controlled way (the limiter brakes to rest, jerk-limited), then hold where the seat is. Faults and
+estop latch: reset, then arm again, and soft start again; an operator park from a latched stop
+brings the seat down first and leaves the latch in place.
+
+No checksum on the wire: a read-back that jumps further than a motor can travel is ignored unless
+it repeats, a disable bit must show in consecutive status replies, and the firmware version must
+be answered the same twice.
 """
 
 from __future__ import annotations
@@ -56,6 +68,9 @@ from drivesim.services.platform.kinematics import (
 )
 
 MOVING_MODES = frozenset({Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING})
+# How far the firmware's read-back target may sit from the read-back position before the seat is
+# held where it stands: both are 8 bit (4 counts a step), so 4 counts of each plus one of margin.
+HOLD_TOLERANCE_COUNTS = 9.0
 
 
 class Reason(Enum):
@@ -77,6 +92,9 @@ class Reason(Enum):
     TRACKING_ERROR = "tracking_error"
     TARGET_MISMATCH = "target_mismatch"
     MOTOR_DISABLED = "motor_disabled"
+    MOTOR_POWER_LOST = "motor_power_lost"
+    OPERATOR_PARK = "operator_park"
+    INTERNAL_ERROR = "internal_error"
 
 
 class FaultCode(Enum):
@@ -85,6 +103,8 @@ class FaultCode(Enum):
     TRACKING_ERROR = "tracking_error"
     TARGET_MISMATCH = "target_mismatch"
     MOTOR_DISABLED = "motor_disabled"
+    MOTOR_POWER = "motor_power"
+    INTERNAL = "internal"
 
 
 _FAULT_REASON = {
@@ -93,7 +113,15 @@ _FAULT_REASON = {
     FaultCode.TRACKING_ERROR: Reason.TRACKING_ERROR,
     FaultCode.TARGET_MISMATCH: Reason.TARGET_MISMATCH,
     FaultCode.MOTOR_DISABLED: Reason.MOTOR_DISABLED,
+    FaultCode.MOTOR_POWER: Reason.MOTOR_POWER_LOST,
+    FaultCode.INTERNAL: Reason.INTERNAL_ERROR,
 }
+# Faults after which the motors are not following their targets: the seat is held where it is
+# measured at once (a controlled stop on the limiter would run ahead of a seat that does not move).
+_MOTORS_NOT_FOLLOWING = frozenset({FaultCode.TRACKING_ERROR, FaultCode.MOTOR_DISABLED, FaultCode.MOTOR_POWER})
+# Faults after which the motors still follow and the link still writes, but the seat cannot be
+# watched (or its controller is not trusted to hold it): park it open-loop, then latch FAULT.
+_PARK_THEN_LATCH = frozenset({FaultCode.FEEDBACK_LOST, FaultCode.INTERNAL})
 
 
 class Refusal(Enum):
@@ -148,6 +176,17 @@ class CoreConfig:
     expected_firmware_version: int | None = smc3.EXPECTED_VERSION  # None: do not check
     clip_margin_counts: int = 20  # keep targets this far inside the firmware clip band
     firmware_clip_min: int = 100
+    # Lost motor power (the hardwired e-stop, a tripped supply): a motor this far from its target
+    # that has not moved this much towards it within the time is not being driven.
+    motor_power_error_counts: float = 12.0
+    motor_power_progress_counts: float = 4.0  # one read-back step
+    motor_power_time_s: float = 0.15
+    hold_refresh_s: float = 0.2  # a held target is sent again this often (no checksum on the wire)
+    # A read-back further than a motor can travel since the last one (plus this) is a corrupt
+    # reply: ignored, unless it repeats (the seat really is there).
+    feedback_outlier_counts: float = 16.0
+    feedback_outliers_to_accept: int = 3
+    disabled_replies_to_fault: int = 2  # consecutive status replies with a disable bit (no checksum)
 
     def __post_init__(self) -> None:
         lim = self.limits
@@ -163,6 +202,11 @@ class CoreConfig:
             "tracking_error_time_s",
             "target_mismatch_time_s",
             "version_query_period_s",
+            "motor_power_error_counts",
+            "motor_power_progress_counts",
+            "motor_power_time_s",
+            "hold_refresh_s",
+            "feedback_outlier_counts",
         )
         for name in positives:
             value = getattr(self, name)
@@ -182,6 +226,11 @@ class CoreConfig:
             raise EnvelopeConfigError("soft start and normal park must stay ≤ 3°/s (below perception)")
         if self.watchdog_park_rate_deg_s > 10.0 or self.watchdog_park_accel_deg_s2 > 20.0:
             raise EnvelopeConfigError("watchdog park must stay ≤ 10°/s and ≤ 20°/s²")
+        if self.motor_power_time_s + self.feedback_poll_period_s > 0.2:
+            raise EnvelopeConfigError("motor_power_time_s plus a poll period must stay within 0.2 s")
+        for name in ("feedback_outliers_to_accept", "disabled_replies_to_fault"):
+            if not isinstance(getattr(self, name), int) or not 1 <= getattr(self, name) <= 10:
+                raise EnvelopeConfigError(f"{name} must be an integer 1..10")
         if self.feedback_timeout_s < 2 * self.feedback_poll_period_s:
             raise EnvelopeConfigError("feedback_timeout_s must cover at least two poll periods")
         # Every motor's full envelope travel must land inside the firmware clip band, with margin.
@@ -247,13 +296,18 @@ class _MotorFeedback:
     """
 
     __slots__ = (
+        "disabled_seen",
         "firmware_target",
         "last_ns",
         "mismatch_since_ns",
+        "outliers",
         "p00",
         "p01",
         "p10",
         "p11",
+        "reading",
+        "stall_pos",
+        "stall_since_ns",
         "track_since_ns",
         "x0",
         "x1",
@@ -264,6 +318,11 @@ class _MotorFeedback:
         self.firmware_target: int | None = None
         self.track_since_ns: int | None = None
         self.mismatch_since_ns: int | None = None
+        self.stall_since_ns: int | None = None  # far from its target and not getting closer since
+        self.stall_pos = 0.0
+        self.outliers = 0  # consecutive read-backs rejected as implausible
+        self.disabled_seen = 0  # consecutive status replies with this motor's disable bit
+        self.reading: float | None = None  # the newest accepted read-back (counts, bin centre)
         self.x0 = self.x1 = 0.0  # position (counts), velocity (counts/s)
         self.p00 = self.p01 = self.p10 = self.p11 = 0.0  # covariance, row by row
 
@@ -355,6 +414,13 @@ class PlatformCore:
         self._target_hold = self.limiter.rest_pose
         self._soft_prev_target: Pose | None = None
         self._soft_target_velocity = [0.0, 0.0, 0.0]
+        # A park that started from FAULT or ESTOP (or a fault that parks first) ends back in this
+        # latched mode: the seat is down, the fault still needs a reset.
+        self._return_to: tuple[Mode, Reason, str] | None = None
+        self._next_hold_ns = now_ns
+        self.hold_frames = 0  # target frames sent to hold the seat where it is measured
+        self.feedback_outliers = 0
+        self._version_candidate: int | None = None
 
     # -- operator and link inputs ---------------------------------------------------------------
 
@@ -378,15 +444,61 @@ class PlatformCore:
         elif self.mode in (Mode.SOFT_START, Mode.ACTIVE):
             self._start_park(now_ns, fast=False, reason=Reason.DISARM_REQUESTED)
             refusal = None
+        elif self.mode in (Mode.FAULT, Mode.ESTOP):
+            return self.park(now_ns)  # the way down from a latched stop
         else:
             refusal = Refusal.NOT_ARMED
         self.last_refusal = refusal
         return refusal
 
+    def park(self, now_ns: int) -> Refusal | None:
+        """The operator's way down: park from where the seat is measured, at ≤ 3°/s.
+
+        Allowed whenever the link is up and the read-back is fresh — from FAULT and ESTOP too
+        (the latch stays: the park ends back in that mode, and a reset is still needed), and
+        never cut short: only an e-stop or a fault stops it. Following seats park as on disarm.
+        """
+        mode = self.mode
+        if mode in (Mode.SOFT_START, Mode.ACTIVE):
+            return self.disarm(now_ns)
+        refusal: Refusal | None = None
+        measured = self.delivered_pose()
+        if mode is Mode.PARKING:
+            refusal = Refusal.PARKING
+        elif not self.link_ok:
+            refusal = Refusal.LINK_DOWN
+        elif measured is None or not self._feedback_fresh(now_ns):
+            refusal = Refusal.NO_FEEDBACK
+        elif not self._emitting and self.region.distance_outside(measured) > math.radians(
+            self.config.start_tolerance_deg
+        ):
+            refusal = Refusal.OUTSIDE_ENVELOPE
+        self.last_refusal = refusal
+        if refusal is not None or measured is None:
+            return refusal
+        if mode in (Mode.FAULT, Mode.ESTOP):
+            self._return_to = (mode, Reason.PARK_DONE, f"parked by the operator; {mode.value} still latched")
+        if self._emitting:
+            # A controlled stop is still braking: the park takes over from the limiter's state.
+            self.ramp.reset(self.limiter.rest_pose)
+        else:
+            self.limiter.reset(measured)
+            self.ramp.reset(self.limiter.output)
+        self._park_fast = False
+        self._emitting = True
+        self._next_frame_ns = now_ns
+        self._transition(now_ns, Mode.PARKING, Reason.OPERATOR_PARK)
+        return None
+
     def estop(self, now_ns: int) -> None:
         if self.mode is not Mode.ESTOP:
+            self._return_to = None  # an e-stop during a park holds; the operator may park again
             self._hold_in_place()
             self._transition(now_ns, Mode.ESTOP, Reason.ESTOP)
+
+    def internal_error(self, now_ns: int, detail: str) -> None:
+        """The shell caught an exception in its loop: park (if moving) and latch, never freeze."""
+        self._fault(now_ns, FaultCode.INTERNAL, detail)
 
     def reset(self, now_ns: int) -> Refusal | None:
         if self.mode not in (Mode.FAULT, Mode.ESTOP):
@@ -398,8 +510,9 @@ class PlatformCore:
         else:
             refusal = None
             self.faults.clear()
+            self._return_to = None
             for fb in self._feedback:
-                fb.track_since_ns = fb.mismatch_since_ns = None
+                fb.track_since_ns = fb.mismatch_since_ns = fb.stall_since_ns = None
             self._transition(now_ns, Mode.SILENT, Reason.RESET)
         self.last_refusal = refusal
         return refusal
@@ -408,15 +521,21 @@ class PlatformCore:
         """The shell lost the port (gone, EOF, write timeout...). Latches FAULT."""
         self.link_ok = False
         self._emitting = False  # nothing can be sent; on reconnect we must not resume the old target
+        if self.mode is Mode.PARKING:
+            self._return_to = None  # the park cannot go on: latch where it stands
         self._fault(now_ns, FaultCode.SERIAL, detail)
 
     def link_restored(self, now_ns: int) -> None:
-        """The port is open again. The firmware may have reset: forget feedback and version."""
+        """The port is open again. The firmware may have reset (a stock UNO does on every open that
+        raises DTR): forget feedback, version and what it holds, and hold the seat where it is
+        measured first (no target goes out before a fresh read-back)."""
         self.link_ok = True
-        self.firmware_version = None
+        self.firmware_version = self._version_candidate = None
         self._feedback = [_MotorFeedback(), _MotorFeedback(), _MotorFeedback()]
         self.parser = smc3.ReplyParser()
-        self._next_poll_ns = self._next_version_ns = now_ns
+        self.motor_targets = None
+        self._sent_history.clear()
+        self._next_poll_ns = self._next_version_ns = self._next_hold_ns = now_ns
 
     def feed_serial(self, now_ns: int, data: bytes) -> None:
         """Bytes read from the port."""
@@ -424,10 +543,25 @@ class PlatformCore:
             if isinstance(reply, smc3.PositionReply):
                 self._on_position(now_ns, reply)
             elif isinstance(reply, smc3.StatusReply):
+                # A cutoff trip latches in the firmware, so it shows in every status reply; one
+                # reply with a bit set may be a corrupt byte (the protocol has no checksum).
+                index = self._motor_index(reply.motor)
+                fb = self._feedback[index] if index is not None else None
+                if fb is None:
+                    continue
                 if reply.disabled_bits & 0x07:
-                    self._fault(now_ns, FaultCode.MOTOR_DISABLED, f"disable bits {reply.disabled_bits:03b}")
+                    fb.disabled_seen += 1
+                    if fb.disabled_seen >= self.config.disabled_replies_to_fault:
+                        self._fault(now_ns, FaultCode.MOTOR_DISABLED, f"disable bits {reply.disabled_bits:03b}")
+                else:
+                    fb.disabled_seen = 0
             elif isinstance(reply, smc3.VersionReply):
-                self.firmware_version = reply.version
+                # The same answer twice: one corrupt reply must not decide what the board is.
+                if reply.version == self._version_candidate:
+                    self.firmware_version = reply.version
+                else:
+                    self._next_version_ns = now_ns  # ask again at once
+                self._version_candidate = reply.version
 
     # -- the tick -------------------------------------------------------------------------------
 
@@ -474,6 +608,10 @@ class PlatformCore:
                 out += smc3.encode_targets(channel_targets(self.motor_targets, self.kinematics))
             self._next_frame_ns = now_ns + self._frame_ns
             self._unwritten = False
+        elif self.link_ok and not self._emitting and self.mode not in MOVING_MODES:
+            hold = self._hold_targets(now_ns)
+            if hold is not None:
+                out += smc3.encode_targets(channel_targets(hold, self.kinematics))
         if self.link_ok:
             if now_ns >= self._next_poll_ns:
                 out += smc3.FEEDBACK_POLL + smc3.STATUS_POLL
@@ -496,10 +634,69 @@ class PlatformCore:
     def _fault(self, now_ns: int, code: FaultCode, detail: str) -> None:
         if code not in self.faults:
             self.faults.append(code)
-        if self.mode in (Mode.FAULT, Mode.ESTOP):
+        reason = _FAULT_REASON[code]
+        mode = self.mode
+        if code in _MOTORS_NOT_FOLLOWING:
+            # A controlled stop would run ahead of motors that do not move: hold where they are.
+            self._emitting = False
+            if mode is Mode.PARKING:
+                self._return_to = None
+        if mode in (Mode.FAULT, Mode.ESTOP):
             return  # already latched; the fault list records the extra cause
-        self._hold_in_place()
-        self._transition(now_ns, Mode.FAULT, _FAULT_REASON[code], detail)
+        if code in _PARK_THEN_LATCH and self.link_ok and mode in MOVING_MODES and self._emitting:
+            # The motors follow and the link writes, but the seat cannot be watched (or the loop
+            # failed): a tilted seat held in FAULT is the worse answer. Park it open-loop at the
+            # watchdog's rate, then latch.
+            if self._return_to is None or self._return_to[0] is not Mode.FAULT:
+                self._return_to = (Mode.FAULT, reason, detail)
+            if mode is not Mode.PARKING:
+                self._start_park(now_ns, fast=True, reason=reason)
+            return
+        if self._emitting:
+            self._hold_in_place()
+        self._return_to = None
+        self._transition(now_ns, Mode.FAULT, reason, detail)
+
+    def _hold_targets(self, now_ns: int) -> tuple[int, int, int] | None:
+        """Targets that hold the seat where it is measured, when the firmware holds something else.
+
+        Whatever the firmware holds is where the seat goes the moment its motors can move again
+        (motor power back, a stuck motor freed, the drive to mid-travel after a reset): so while
+        the seat is not being moved, the firmware's target must be where the seat is. A target
+        consistent with the read-back is left alone (no frames while all is well); otherwise the
+        read-back's position is sent, again every ``hold_refresh_s`` while it is still off.
+        Only with fresh read-back: with none, nothing better is known than what it holds.
+        """
+        if not self._feedback_fresh(now_ns) or now_ns < self._next_hold_ns:
+            return None
+        sent = self.motor_targets
+        hold: list[int] = []
+        off = False
+        for i, fb in enumerate(self._feedback):
+            reading, held = fb.reading, fb.firmware_target
+            if reading is None or held is None:
+                return None
+            # The 8-bit read-back gives the position and the held target to 4 counts each.
+            if abs(held + 1.5 - reading) > HOLD_TOLERANCE_COUNTS:
+                off = True
+            previous = sent[i] if sent is not None else None
+            if previous is not None and abs(previous - reading) <= 2.0:
+                hold.append(previous)  # the last target sent is where the seat stands: keep it exactly
+            else:
+                hold.append(round(reading))
+        if not off:
+            return None
+        low = self.config.firmware_clip_min
+        counts = (
+            min(1023 - low, max(low, hold[0])),
+            min(1023 - low, max(low, hold[1])),
+            min(1023 - low, max(low, hold[2])),
+        )
+        self.motor_targets = counts
+        self._sent_history.append((now_ns, counts))
+        self._next_hold_ns = now_ns + round(self.config.hold_refresh_s * NS_PER_S)
+        self.hold_frames += 1
+        return counts
 
     def _hold_in_place(self) -> None:
         """Controlled stop: freeze the limiter's target; frames continue until the output settles."""
@@ -509,7 +706,7 @@ class PlatformCore:
 
     def _arm_refusal(self, now_ns: int) -> Refusal | None:
         mode = self.mode
-        if mode in (Mode.FAULT, Mode.ESTOP):
+        if mode in (Mode.FAULT, Mode.ESTOP) or self._return_to is not None:
             return Refusal.FAULT_LATCHED
         if mode in (Mode.ARMING, Mode.SOFT_START, Mode.ACTIVE):
             return Refusal.ALREADY_ARMED
@@ -596,7 +793,12 @@ class PlatformCore:
         self.frames_sent += 1
         if mode is Mode.PARKING and self.limiter.stationary and self.ramp.distance(self._park_pose) == 0.0:
             self._emitting = False
-            self._transition(now_ns, Mode.PARKED, Reason.PARK_DONE)
+            if self._return_to is not None:
+                latched, reason, detail = self._return_to
+                self._return_to = None
+                self._transition(now_ns, latched, reason, detail)
+            else:
+                self._transition(now_ns, Mode.PARKED, Reason.PARK_DONE)
         elif mode in (Mode.FAULT, Mode.ESTOP) and self.limiter.stationary:
             self._emitting = False
 
@@ -613,10 +815,31 @@ class PlatformCore:
         if index is None:
             return
         fb = self._feedback[index]
-        fb.update(now_ns, float(reply.feedback_counts))
+        cfg = self.config
+        # The read-back is 8 bit: the position lies in a 4-count step; take the step's centre.
+        counts = reply.feedback_counts + 1.5
+        if fb.last_ns is not None and fb.outliers + 1 < cfg.feedback_outliers_to_accept:
+            # No checksum on the wire: a reading further than the motor can have travelled since
+            # the last one is a corrupt reply, not a position (it must never set a soft-start
+            # origin). The same jump several times running is real (the seat is there).
+            dt = max(0.0, (now_ns - fb.last_ns) / NS_PER_S)
+            motor = self.kinematics.motors[index]
+            reach = self.limits.motor_speed_max_deg_s * motor.counts_per_deg * dt + cfg.feedback_outlier_counts
+            predicted = fb.x0 + fb.x1 * min(dt, 0.1)
+            last = fb.reading if fb.reading is not None else counts
+            if abs(counts - predicted) > reach and abs(counts - last) > reach:
+                fb.outliers += 1
+                self.feedback_outliers += 1
+                return
+        if fb.outliers:
+            fb.last_ns = None  # the jump was real: start the filter again where the seat is
+        fb.outliers = 0
+        fb.update(now_ns, counts)
+        fb.reading = counts
         fb.firmware_target = reply.target_counts
         if not self._emitting or self.motor_targets is None:
             fb.track_since_ns = fb.mismatch_since_ns = None
+            self._check_driven(now_ns, index, fb)
             return
         cfg = self.config
         sent = self.motor_targets[index]
@@ -651,6 +874,48 @@ class PlatformCore:
                 )
         else:
             fb.mismatch_since_ns = None
+        if fb.mismatch_since_ns is None:
+            # Judged against what the firmware holds, once that is something we sent.
+            self._check_driven(now_ns, index, fb)
+
+    def _check_driven(self, now_ns: int, index: int, fb: _MotorFeedback) -> None:
+        """Lost drive: far from the target the firmware holds, and not getting any closer.
+
+        A driven motor closes on its target within its servo lag; one without power (the
+        hardwired e-stop, a tripped supply or driver) or jammed stays where it is while the
+        target moves on — and would jump there when the drive comes back. Speed-aware: the clock
+        restarts whenever the motor has made a read-back step of progress, so a motor that is
+        merely behind a fast command is never taken for one without power. A seat held still
+        while the power is cut cannot be told from one with power; it also has nowhere to jump.
+        """
+        cfg = self.config
+        reading = fb.reading
+        # While frames go out, what we last sent is the target (the read-back may lag behind it);
+        # while holding, what the firmware says it holds (after a reset: mid-travel).
+        if self._emitting and self.motor_targets is not None:
+            target: float | None = float(self.motor_targets[index])
+        else:
+            target = fb.firmware_target + 1.5 if fb.firmware_target is not None else None
+        if reading is None or target is None or not self.link_ok:
+            fb.stall_since_ns = None
+            return
+        error = target - reading
+        if abs(error) <= cfg.motor_power_error_counts:
+            fb.stall_since_ns = None
+            return
+        if fb.stall_since_ns is None or (reading - fb.stall_pos) * error >= cfg.motor_power_progress_counts * abs(
+            error
+        ):
+            fb.stall_since_ns, fb.stall_pos = now_ns, reading  # (re)start: it is moving towards its target
+            return
+        if now_ns - fb.stall_since_ns >= cfg.motor_power_time_s * NS_PER_S:
+            channel = self.kinematics.motors[index].channel
+            self._fault(
+                now_ns,
+                FaultCode.MOTOR_POWER,
+                f"motor {channel} is not following its target ({error:+.0f} counts for "
+                f"{(now_ns - fb.stall_since_ns) / 1e6:.0f} ms): motor power cut, a tripped driver or a jam",
+            )
 
     def _motor_index(self, firmware_motor: int) -> int | None:
         channel = "ABC"[firmware_motor - 1]

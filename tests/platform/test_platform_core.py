@@ -8,12 +8,13 @@ from platform_sim import CFG, MS, TICK, Rig, check_frames, contiguous_runs, sine
 from drivesim.services.platform import smc3
 from drivesim.services.platform.core import (
     MOVING_MODES,
+    FaultCode,
     Mode,
     PlatformCore,
     Reason,
     Refusal,
 )
-from drivesim.services.platform.kinematics import Pose, counts_to_pose
+from drivesim.services.platform.kinematics import Pose, counts_to_pose, pose_to_counts
 
 
 def test_boots_silent_and_needs_arm_and_one_second_of_stream():
@@ -39,10 +40,13 @@ def test_arm_refused_without_feedback_or_known_firmware():
     core = PlatformCore(now_ns=0)
     assert core.arm(MS) is Refusal.FIRMWARE_UNKNOWN
     core.feed_serial(MS, smc3.encode_frame("v", 0, 70))
+    assert core.arm(MS) is Refusal.FIRMWARE_UNKNOWN  # one answer could be a corrupt byte
+    core.feed_serial(MS, smc3.encode_frame("v", 0, 70))
     assert core.arm(MS) is Refusal.NO_FEEDBACK
-    core.feed_serial(MS, smc3.encode_frame("v", 0, 69))
-    assert core.arm(MS) is Refusal.FIRMWARE_UNKNOWN
-    assert core.mode is Mode.SILENT
+    wrong = PlatformCore(now_ns=0)
+    wrong.feed_serial(MS, smc3.encode_frame("v", 0, 69) * 2)
+    assert wrong.arm(MS) is Refusal.FIRMWARE_UNKNOWN
+    assert core.mode is Mode.SILENT and wrong.mode is Mode.SILENT
 
 
 def test_soft_start_from_tilted_seat_is_bumpless_and_below_perception():
@@ -116,22 +120,31 @@ def test_a_firmware_still_holding_a_recent_frame_is_no_fault():
     assert not any(t.reason is Reason.TARGET_MISMATCH for t in rig.transitions)
 
 
-def test_stuck_motor_is_a_tracking_error_fault_that_latches():
+def test_a_motor_that_stops_following_is_caught_in_200_ms_and_held_where_it_stands():
+    # A stuck motor looks to the host like one without power (the hardwired e-stop): the
+    # firmware's target runs on while the motor stays. When it frees (power back), it must not
+    # jump to the target it was last sent.
     rig = Rig()
     rig.engage(sine())
+    rig.run(1.0, sine(6.0, 0.5))
     rig.plant.stuck.add("A")
-    rig.run(3.0, sine(6.0, 0.5))
+    stuck_ns = rig.now
+    rig.run(1.0, sine(6.0, 0.5))
     assert rig.core.mode is Mode.FAULT
-    assert any(t.reason is Reason.TRACKING_ERROR for t in rig.transitions)
-    rig.plant.stuck.clear()
+    fault = next(t for t in rig.transitions if t.new is Mode.FAULT)
+    assert fault.reason is Reason.MOTOR_POWER_LOST and "motor A" in fault.detail
+    assert fault.time_ns - stuck_ns <= 200 * MS, (fault.time_ns - stuck_ns) / MS
+    stuck_at = rig.plant.positions["A"]
+    assert abs(rig.plant.targets["A"] - stuck_at) <= 2  # the firmware now holds where it stands
+    rig.plant.stuck.clear()  # the drive comes back
     rig.run(1.0, sine(6.0))
+    assert abs(rig.plant.positions["A"] - stuck_at) <= 2
     assert rig.core.mode is Mode.FAULT
     n = len(rig.plant.frames)
     rig.run(1.0, sine(6.0))
-    assert len(rig.plant.frames) == n  # quiet after the controlled stop
+    assert len(rig.plant.frames) == n  # quiet while the firmware holds where the seat is
     assert rig.core.arm(rig.now) is Refusal.FAULT_LATCHED
     assert rig.core.reset(rig.now) is None and rig.core.mode is Mode.SILENT
-    check_frames(rig.plant.frames, CFG.limits, CFG.kinematics)
 
 
 def test_serial_fault_latches_and_reconnect_does_not_move():
@@ -152,10 +165,15 @@ def test_serial_fault_latches_and_reconnect_does_not_move():
     assert len(rig.plant.frames) == n and rig.core.mode is Mode.SILENT
 
 
-def test_disabled_motor_bit_faults():
+def test_disabled_motor_bit_faults_when_it_persists_but_one_corrupt_status_does_not():
     rig = Rig()
     rig.engage()
+    # No checksum: one status reply with a disable bit may be a flipped byte; a real cutoff trip
+    # latches in the firmware and shows in every reply after it.
     rig.core.feed_serial(rig.now, smc3.encode_status_reply(1, 1, 0b010, 0))
+    rig.run(0.2, lambda t: (0.0, 0.0, 0.0))
+    assert rig.core.mode is Mode.ACTIVE
+    rig.core.feed_serial(rig.now, smc3.encode_status_reply(1, 1, 0b010, 0) * 2)
     rig.tick()
     assert rig.core.mode is Mode.FAULT and rig.transitions[-1].reason is Reason.MOTOR_DISABLED
 
@@ -231,13 +249,16 @@ class CoreMachine(RuleBasedStateMachine):
         for tr in out.transitions:
             assert isinstance(tr.reason, Reason)
             if tr.old in (Mode.FAULT, Mode.ESTOP):
-                assert tr.reason in (Reason.RESET, Reason.ESTOP)
-        if targets:
-            assert (
-                before in MOVING_MODES
-                or before in (Mode.FAULT, Mode.ESTOP)
-                or any(t.new is Mode.SOFT_START for t in out.transitions)
-            ), before
+                assert tr.reason in (Reason.RESET, Reason.ESTOP, Reason.OPERATOR_PARK)
+        moving = (
+            before in MOVING_MODES
+            or before in (Mode.FAULT, Mode.ESTOP)
+            or any(t.new in (Mode.SOFT_START, Mode.PARKING) for t in out.transitions)
+        )
+        if targets and not moving:
+            # A still seat gets only targets that hold it where it stands.
+            for channel, count in targets:
+                assert abs(count - self.rig.plant.positions[channel]) <= 2.5, (before, channel, count)
 
     @rule(n=st.integers(1, 120))
     def command(self, n):
@@ -274,6 +295,10 @@ class CoreMachine(RuleBasedStateMachine):
         self.latched = True
 
     @rule()
+    def park(self):
+        self.rig.core.park(self.rig.now)
+
+    @rule()
     def reset(self):
         if self.rig.core.reset(self.rig.now) is None:
             self.latched = False
@@ -281,7 +306,11 @@ class CoreMachine(RuleBasedStateMachine):
     @invariant()
     def latch_holds(self):
         if self.latched:
-            assert self.rig.core.mode in (Mode.FAULT, Mode.ESTOP)
+            # An operator park from a latched stop ends in that stop again (reset still needed).
+            core = self.rig.core
+            assert core.mode in (Mode.FAULT, Mode.ESTOP) or (
+                core.mode is Mode.PARKING and core._return_to is not None
+            ), core.mode
 
     def teardown(self):
         check_frames(self.rig.plant.frames, CFG.limits, CFG.kinematics)
@@ -296,3 +325,132 @@ def test_every_refusal_tells_the_operator_what_to_do() -> None:
 
     assert set(REFUSAL_HELP) == set(Refusal)
     assert all(len(text) > 10 for text in REFUSAL_HELP.values())
+
+
+# -- holding where the seat is, and the way down (issue: safety against the real controller) --
+
+CORNERS_DEG = [(p, r) for p in (-4.0, 6.0) for r in (-8.0, 8.0)] + [(6.0, 0.0), (-4.0, 0.0), (0.0, 8.5)]
+
+
+def _tilt_and_hold(rig: Rig, pitch_deg: float, roll_deg: float) -> None:
+    pose = (math.radians(pitch_deg), math.radians(roll_deg), math.radians(3.0))
+    rig.engage(lambda t: (0.0, 0.0, 0.0))
+    rig.run(1.5, lambda t: pose)
+    assert rig.core.mode is Mode.ACTIVE
+
+
+def test_motor_power_cut_while_moving_is_caught_within_200_ms_and_power_back_moves_nothing():
+    rig = Rig()
+    rig.engage(sine())
+    rig.run(1.0, sine(6.0, 0.5))
+    rig.plant.stuck.update("ABC")  # the hardwired e-stop cuts motor power; read-back still answers
+    cut_ns = rig.now
+    rig.run(0.5, sine(6.0, 0.5))
+    fault = next(t for t in rig.transitions if t.new is Mode.FAULT)
+    assert fault.reason is Reason.MOTOR_POWER_LOST
+    assert fault.time_ns - cut_ns <= 200 * MS, (fault.time_ns - cut_ns) / MS
+    held = dict(rig.plant.positions)
+    rig.run(0.5, sine(6.0, 0.5))
+    rig.plant.stuck.clear()  # e-stop released: power back
+    rig.run(2.0, sine(6.0, 0.5))
+    for channel, position in held.items():
+        assert abs(rig.plant.positions[channel] - position) <= 2.0, (channel, position, rig.plant.positions)
+    assert rig.core.mode is Mode.FAULT
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.sampled_from(CORNERS_DEG), st.sampled_from(["estop", "fault"]), st.booleans())
+def test_from_fault_or_estop_the_operator_parks_below_3_deg_s_even_after_an_estop_mid_park(
+    corner: tuple[float, float], stop: str, estop_mid_park: bool
+) -> None:
+    rig = Rig()
+    _tilt_and_hold(rig, *corner)
+    if stop == "estop":
+        rig.core.estop(rig.now)
+    else:
+        rig.core._fault(rig.now, FaultCode.TARGET_MISMATCH, "injected")  # the firmware is not trusted
+    rig.run(0.5)
+    latched = rig.core.mode
+    assert latched in (Mode.FAULT, Mode.ESTOP)
+    before = len(rig.plant.frames)
+    assert rig.core.park(rig.now) is None
+    if estop_mid_park:
+        rig.run(1.0)
+        assert rig.core.mode is Mode.PARKING
+        rig.core.estop(rig.now)
+        rig.run(0.5)
+        assert rig.core.mode is Mode.ESTOP  # an e-stop during the park holds...
+        latched = Mode.ESTOP
+        check_frames(rig.plant.frames[before:], CFG.limits, CFG.kinematics)  # the stop: envelope limits
+        before = len(rig.plant.frames)
+        assert rig.core.park(rig.now) is None  # ...and the operator can park again
+    rig.run(5.0)
+    assert rig.core.mode is latched, rig.core.mode  # down, and still latched: reset needed
+    park_counts = pose_to_counts(Pose(0.0, 0.0, 0.0), CFG.kinematics)
+    for m, count in zip(CFG.kinematics.motors, park_counts, strict=True):
+        assert abs(rig.plant.positions[m.channel] - count) <= 1.0
+    check_frames(rig.plant.frames[before:], CFG.limits, CFG.kinematics, rate_deg_s=3.0, accel_deg_s2=10.0)
+
+
+def test_feedback_lost_while_moving_parks_open_loop_then_latches():
+    # An overloaded host (or a starved controller) stops the read-back: holding a tilted seat in
+    # FAULT is the worse answer; the link still writes, so the seat is parked, then latched.
+    rig = Rig()
+    _tilt_and_hold(rig, 5.0, 6.0)
+    replies_off = rig.core.feed_serial
+    rig.core.feed_serial = lambda now, data: None
+    rig.run(0.5, lambda t: (math.radians(5.0), math.radians(6.0), 0.0))
+    parking = next(t for t in rig.transitions if t.new is Mode.PARKING)
+    assert parking.reason is Reason.FEEDBACK_LOST
+    rig.run(4.0, lambda t: (math.radians(5.0), math.radians(6.0), 0.0))
+    assert rig.core.mode is Mode.FAULT and rig.transitions[-1].reason is Reason.FEEDBACK_LOST
+    park_counts = pose_to_counts(Pose(0.0, 0.0, 0.0), CFG.kinematics)
+    assert tuple(rig.plant.targets[m.channel] for m in CFG.kinematics.motors) == park_counts
+    rig.core.feed_serial = replies_off
+
+
+def test_a_corrupt_read_back_just_before_soft_start_does_not_move_its_origin():
+    tilted = Pose(math.radians(2.0), math.radians(-3.0), 0.0)
+    rig = Rig(initial_pose=tilted)
+    rig.run(0.2)
+    assert rig.core.arm(rig.now) is None
+    rig.run(0.98, lambda t: (0.0, 0.0, 0.0))
+    # One reply with a wrong data byte (no checksum): motor A far from where it is.
+    rig.core.feed_serial(rig.now, smc3.encode_position_reply(1, 900, 900))
+    rig.run(0.1, lambda t: (0.0, 0.0, 0.0))
+    assert rig.core.mode is Mode.SOFT_START and rig.core.feedback_outliers == 1
+    first = counts_to_pose(rig.plant.frames[0][1], CFG.kinematics)
+    assert max(abs(a - b) for a, b in zip(first, tilted, strict=True)) < math.radians(0.3)
+
+
+def test_after_a_controller_reset_the_first_target_is_the_measured_position():
+    # A reopened port resets a stock UNO: it drives every motor towards 512. The first target
+    # the host sends must hold the seat where it is measured, not resume anything.
+    tilted = Pose(math.radians(4.0), math.radians(5.0), 0.0)
+    rig = Rig(initial_pose=tilted)
+    rig.run(0.3)
+    rig.core.link_fault(rig.now, "injected")
+    rig.plant.connected = False
+    rig.run(0.2)
+    rig.plant.connected = True
+    rig.plant.targets = {"A": 512, "B": 512, "C": 512}  # the reset's setup(): mid-travel
+    rig.plant.target_history.append(dict(rig.plant.targets))
+    n = len(rig.plant.frames)
+    rig.core.link_restored(rig.now)
+    rig.run(0.5)
+    assert len(rig.plant.frames) > n
+    _, first = rig.plant.frames[n]
+    for m, count in zip(CFG.kinematics.motors, first, strict=True):
+        # The plant moved towards 512 until the hold landed; the hold is where it was then.
+        assert abs(rig.plant.positions[m.channel] - count) <= 2.0
+    assert rig.core.mode is Mode.FAULT
+
+
+def test_an_exception_in_the_loop_parks_and_latches():
+    rig = Rig()
+    _tilt_and_hold(rig, 4.0, 0.0)
+    rig.core.internal_error(rig.now, "step: ValueError: injected")
+    rig.run(3.0, lambda t: (math.radians(4.0), 0.0, 0.0))
+    reasons = [t.reason for t in rig.transitions[-2:]]
+    assert reasons == [Reason.INTERNAL_ERROR, Reason.INTERNAL_ERROR]
+    assert rig.core.mode is Mode.FAULT
