@@ -169,7 +169,7 @@ class Received(Generic[M]):
     publish_ns: int  # Zenoh timestamp (ns since epoch) or 0
 
 
-class _Limiter:
+class LogLimiter:
     """Log the first few problems per key, then every hundredth."""
 
     def __init__(self) -> None:
@@ -489,7 +489,7 @@ class Bus:
         self.prefix = rig_prefix(rig)
         self.clock: Clock = clock or SystemClock()
         self.counters = Counters()
-        self._limiter = _Limiter()
+        self._limiter = LogLimiter()
         self._closeables: list[Any] = []
         self._tokens: list[Any] = []
         self._lock = threading.Lock()

@@ -33,7 +33,16 @@ from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
-from drivesim.common.bus import BackgroundPublisher, Bus, Counters, Publisher, Received, Subscriber, Waker
+from drivesim.common.bus import (
+    BackgroundPublisher,
+    Bus,
+    Counters,
+    LogLimiter,
+    Publisher,
+    Received,
+    Subscriber,
+    Waker,
+)
 from drivesim.common.clock import Clock, ManualClock, use_realtime_priority
 from drivesim.common.config import ConfigError, Params
 from drivesim.common.messages import (
@@ -228,6 +237,11 @@ class Core:
         makes them off the step thread; results arrive in a later step's inbox."""
         return []
 
+    def check_params(self, values: dict[str, Any], now_ns: int) -> None:
+        """Refuse (ControlError) a ``params.set`` whose values are well-typed but wrong for the
+        core's state (e.g. following a cueing instance that does not exist); before anything
+        is stored."""
+
     def params_changed(self, changed: dict[str, Any]) -> None:
         """Apply parameters already validated and stored in ``self.params``."""
 
@@ -288,6 +302,7 @@ class ServiceShell:
         self._call_results: list[CallResult] = []
         self._calls_lock = threading.Lock()
         self._call_worker: threading.Thread | None = None
+        self._publish_log = LogLimiter()
 
     # -- setup ---------------------------------------------------------
 
@@ -393,6 +408,7 @@ class ServiceShell:
             if op == "params.get":
                 return ControlReply(ok=True, result=self.core.params.as_dict())
             if op == "params.set":
+                self.core.check_params(dict(args), now_ns)
                 changed = self.core.params.update(args, where=f"{self.service}")
                 if changed:
                     self.core.params_changed(changed)
@@ -419,8 +435,16 @@ class ServiceShell:
         )
 
     def _publish(self, outputs: list[tuple[str, Message]]) -> None:
+        # A put that raises (a closed session, a message the codec refuses) is counted and
+        # logged; it must never end the loop that runs the core (the platform's watchdog).
         for name, msg in outputs:
-            self._pubs[name].put(msg)
+            try:
+                self._pubs[name].put(msg)
+            except Exception as exc:
+                self.counters.add("publish_errors")
+                self.last_error = f"publish {name}: {type(exc).__name__}: {exc}"
+                if self._publish_log.should_log(name):
+                    log.exception("%s: publishing %s failed", self.service, name)
 
     # -- calls to other services (worker thread) ------------------------
 
@@ -550,6 +574,26 @@ class ServiceShell:
         if ready:
             ready()
         code = 0
+        try:
+            self._loop()
+        finally:
+            # However the loop ended (asked to stop, or an exception nobody caught), the core's
+            # stop runs: the platform parks there.
+            self.lifecycle = Lifecycle.STOPPING
+            with self._step_lock:
+                try:
+                    self._publish(self.core.stop(self.clock.now_ns()))
+                    self._send_calls()
+                except Exception:
+                    log.exception("%s stop failed", self.service)
+                self._run_controls(self.clock.now_ns())
+            for name, pub in self._background.items():
+                if not pub.flush(timeout_s=1.0):
+                    log.warning("%s: the last %s messages were not all sent", self.service, name)
+            self._finish_calls(timeout_s=5.0)
+        return code or self._exit_code
+
+    def _loop(self) -> None:
         seen = self.waker.version
         while not self._stop.is_set():
             now = self.clock.now_ns()
@@ -573,19 +617,6 @@ class ServiceShell:
                 if wake is not None and now < wake and not handled and not self._results_waiting():
                     continue  # woken early (a trigger moved the deadline); it has not come yet
                 self._step_once(now)
-        self.lifecycle = Lifecycle.STOPPING
-        with self._step_lock:
-            try:
-                self._publish(self.core.stop(self.clock.now_ns()))
-                self._send_calls()
-            except Exception:
-                log.exception("%s stop failed", self.service)
-            self._run_controls(self.clock.now_ns())
-        for name, pub in self._background.items():
-            if not pub.flush(timeout_s=1.0):
-                log.warning("%s: the last %s messages were not all sent", self.service, name)
-        self._finish_calls(timeout_s=5.0)
-        return code or self._exit_code
 
     def _step_once(self, now: int) -> None:
         """Fill the inbox, step the core once, publish; the caller holds the step lock."""

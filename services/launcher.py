@@ -32,7 +32,8 @@ from drivesim.common.topics import check_name
 log = logging.getLogger("drivesim.launcher")
 
 RESTART_POLICIES = ("always", "on-failure", "never")
-STOP_GRACE_S = 1.5  # then SIGKILL: every child is gone within 2 s of Ctrl-C
+STOP_GRACE_S = 1.5  # then SIGKILL: every child is gone within 2 s of Ctrl-C...
+PLATFORM_STOP_GRACE_S = 16.0  # ...but the platform, whose park at stop is never cut short (its own bound: 15 s)
 RECORDER_READY_S = 20.0  # the others wait this long for a recorder to subscribe
 
 
@@ -333,8 +334,8 @@ class Launcher:
                 if child.proc is not None and child.proc.poll() is None:
                     child.proc.send_signal(signal.SIGTERM)
             deadline = time.monotonic() + STOP_GRACE_S * share
-            for child in group:
-                _wait(child, deadline)
+            for child in sorted(group, key=_is_platform):  # the platform last: it may still be parking
+                _wait(child, time.monotonic() + PLATFORM_STOP_GRACE_S if _is_platform(child) else deadline)
         for child in live:
             if child.proc is not None and child.proc.poll() is None:
                 log.warning("%s did not stop in time; killing it", child.name)
@@ -343,6 +344,10 @@ class Launcher:
         if self._ready_dir is not None:
             shutil.rmtree(self._ready_dir, ignore_errors=True)
         log.info("all processes stopped")
+
+
+def _is_platform(child: Child) -> bool:
+    return child.spec is not None and child.spec.service == "platform"
 
 
 def _wait(child: Child, deadline: float) -> None:

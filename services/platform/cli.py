@@ -38,7 +38,12 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
     ops = p.add_subparsers(dest="platform_command", metavar="ACTION", required=True)
     for name, help_text in (
         ("arm", "arm: motion starts after 1 s of a steady, valid command stream, with a soft start"),
-        ("disarm", "park the seat at a rate below perception"),
+        ("disarm", "park the seat at a rate below perception (from a fault or e-stop too: see park)"),
+        (
+            "park",
+            "bring the seat down from where it is measured at <= 3 deg/s, also from a latched fault or "
+            "e-stop (the latch stays: reset, then arm)",
+        ),
         ("estop", "controlled stop, latched until reset (a real rig also needs a hardwired e-stop)"),
         ("reset", "clear a latched fault or e-stop (then arm again)"),
         ("state", "mode, followed cueing instance and control term"),
@@ -48,7 +53,17 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
         rig_options(q)
         q.set_defaults(func=lambda a, op=name: _ask(a, op, {}))
 
-    q = ops.add_parser("tune", help="write servo tuning to the SMC3 firmware (seat must be still)")
+    q = ops.add_parser(
+        "reconnect",
+        help="open the serial port again after a link fault or a crash (a stock SMC3 resets on open: "
+        "it drives the seat to mid-travel; you are asked to confirm)",
+    )
+    q.add_argument("--instance", default="main", help="platform instance (default main)")
+    q.add_argument("--yes", action="store_true", help="confirm without asking (scripts)")
+    rig_options(q)
+    q.set_defaults(func=_reconnect)
+
+    q = ops.add_parser("tune", help="write servo tuning to the SMC3 firmware (seat must be silent or parked)")
     q.add_argument("--instance", default="main")
     q.add_argument("--motors", default="1,2,3", help="which motors, e.g. 1,2 (default all)")
     for key in ("kp", "ki", "kd"):
@@ -74,6 +89,22 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
     u.add_argument("--platform", dest="instance", default="main", help="platform instance (default main)")
     rig_options(u)
     u.set_defaults(func=lambda a: _ask(a, "use", {"instance": a.name}))
+
+
+def _reconnect(args: argparse.Namespace) -> int:
+    if not args.yes:
+        print(
+            "Opening the port resets a stock SMC3 (Arduino UNO): after its bootloader it drives every motor to\n"
+            "mid-travel at full power, before drivesim can hold the seat where it is. Nobody should be seated,\n"
+            "unless the board's reset-on-open is disabled in hardware (docs/platform.md)."
+        )
+        if not sys.stdin.isatty():
+            print("not confirmed (no terminal): run with --yes to reconnect", file=sys.stderr)
+            return 1
+        if input("Open the port now? [y/N] ").strip().lower() not in ("y", "yes"):
+            print("not reconnected", file=sys.stderr)
+            return 1
+    return _ask(args, "reconnect", {"confirm": True})
 
 
 def _tune(args: argparse.Namespace) -> int:

@@ -322,7 +322,7 @@ class _MotorFeedback:
         self.stall_pos = 0.0
         self.outliers = 0  # consecutive read-backs rejected as implausible
         self.disabled_seen = 0  # consecutive status replies with this motor's disable bit
-        self.reading: float | None = None  # the newest accepted read-back (counts, bin centre)
+        self.reading: float | None = None  # the newest accepted read-back (counts, 4-count steps)
         self.x0 = self.x1 = 0.0  # position (counts), velocity (counts/s)
         self.p00 = self.p01 = self.p10 = self.p11 = 0.0  # covariance, row by row
 
@@ -421,6 +421,7 @@ class PlatformCore:
         self.hold_frames = 0  # target frames sent to hold the seat where it is measured
         self.feedback_outliers = 0
         self._version_candidate: int | None = None
+        self.parameter_replies: dict[str, tuple[int, int]] = {}  # newest answer per letter (tune read-back)
 
     # -- operator and link inputs ---------------------------------------------------------------
 
@@ -555,6 +556,8 @@ class PlatformCore:
                         self._fault(now_ns, FaultCode.MOTOR_DISABLED, f"disable bits {reply.disabled_bits:03b}")
                 else:
                     fb.disabled_seen = 0
+            elif isinstance(reply, smc3.ParameterReply):
+                self.parameter_replies[reply.letter] = (reply.d1, reply.d2)
             elif isinstance(reply, smc3.VersionReply):
                 # The same answer twice: one corrupt reply must not decide what the board is.
                 if reply.version == self._version_candidate:
@@ -673,11 +676,12 @@ class PlatformCore:
         hold: list[int] = []
         off = False
         for i, fb in enumerate(self._feedback):
-            reading, held = fb.reading, fb.firmware_target
-            if reading is None or held is None:
+            if fb.reading is None or fb.firmware_target is None:
                 return None
-            # The 8-bit read-back gives the position and the held target to 4 counts each.
-            if abs(held + 1.5 - reading) > HOLD_TOLERANCE_COUNTS:
+            # The 8-bit read-back gives the position and the held target to 4 counts each: both
+            # lie in [value, value + 3], so compare (and hold) the steps' centres.
+            reading = fb.reading + 1.5
+            if abs(fb.firmware_target + 1.5 - reading) > HOLD_TOLERANCE_COUNTS:
                 off = True
             previous = sent[i] if sent is not None else None
             if previous is not None and abs(previous - reading) <= 2.0:
@@ -816,8 +820,7 @@ class PlatformCore:
             return
         fb = self._feedback[index]
         cfg = self.config
-        # The read-back is 8 bit: the position lies in a 4-count step; take the step's centre.
-        counts = reply.feedback_counts + 1.5
+        counts = float(reply.feedback_counts)  # 8 bit: the position lies in [counts, counts + 3]
         if fb.last_ns is not None and fb.outliers + 1 < cfg.feedback_outliers_to_accept:
             # No checksum on the wire: a reading further than the motor can have travelled since
             # the last one is a corrupt reply, not a position (it must never set a soft-start
@@ -889,7 +892,7 @@ class PlatformCore:
         while the power is cut cannot be told from one with power; it also has nowhere to jump.
         """
         cfg = self.config
-        reading = fb.reading
+        reading = fb.reading + 1.5 if fb.reading is not None else None  # the 4-count step's centre
         # While frames go out, what we last sent is the target (the read-back may lag behind it);
         # while holding, what the firmware says it holds (after a reset: mid-travel).
         if self._emitting and self.motor_targets is not None:

@@ -4,8 +4,14 @@ Public methods never raise for link problems: they return a result and set :attr
 (reason + detail). A fault here must become a latched FAULT in the core; reconnecting only
 restores the byte path, never motion (that needs reset and re-arm).
 
-Opening the port asserts DTR, which resets an Arduino UNO: the stock firmware then drives every
-motor to mid-travel. Open the port before anyone is seated.
+Opening the port with DTR rising resets an Arduino UNO: after its bootloader the stock firmware
+drives every motor to mid-travel at full power. What software can do about it is done here: DTR
+and RTS are asked low before the open (pyserial applies them right after it; Linux raises both
+during open() itself, so a stock UNO still resets on the first open), and HUPCL is cleared once
+open, so DTR stays up when this process ends — even by kill -9 — and the next open makes no
+edge. The hardware fix (a capacitor or resistor on the UNO's reset line, or a parking firmware)
+is in docs/platform.md. Who may open the port, and when, is the service's decision: this class
+never reopens by itself (:meth:`reconnect` is an explicit call).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import contextlib
 import enum
 import os
 import select
+import termios
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -80,6 +87,7 @@ class SerialLink:
         self.bytes_written = 0
         self.bytes_read = 0
         self.opens = 0
+        self.hupcl_cleared = False
 
     @property
     def is_open(self) -> bool:
@@ -90,8 +98,8 @@ class SerialLink:
         self._close_port()
         self._next_attempt = self._clock() + self.reconnect_interval_s
         try:
-            self._port = self._factory(
-                self.path,
+            port = self._factory(
+                None,  # not opened yet: DTR and RTS are set first
                 self.baudrate,
                 bytesize=serial.EIGHTBITS,
                 parity=serial.PARITY_NONE,
@@ -100,16 +108,22 @@ class SerialLink:
                 write_timeout=self.write_timeout_s,
                 exclusive=True,  # a second process on the same port would interleave frames
             )
+            port.port = self.path
+            port.dtr = False
+            port.rts = False
+            port.open()
+            self._port = port
         except (serial.SerialException, OSError, ValueError) as exc:
             self._port = None
             self._set_fault(LinkFaultReason.OPEN_FAILED, exc)
             return False
+        self.hupcl_cleared = _clear_hupcl(getattr(self._port, "fd", None))
         self.fault = None
         self.opens += 1
         return True
 
     def reconnect(self) -> bool:
-        """Rate-limited re-open after a fault; call it from the shell's loop. True when open."""
+        """Rate-limited re-open after a fault (an operator's decision, never automatic). True when open."""
         if self.is_open:
             return True
         if self._clock() < self._next_attempt:
@@ -188,3 +202,16 @@ class SerialLink:
             with contextlib.suppress(Exception):
                 self._port.close()
         self._port = None
+
+
+def _clear_hupcl(fd: object) -> bool:
+    """Keep DTR up when the port closes (so the next open does not reset an UNO). True if done."""
+    if not isinstance(fd, int):
+        return False
+    try:
+        attrs = termios.tcgetattr(fd)
+        attrs[2] &= ~termios.HUPCL
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except (termios.error, OSError):
+        return False
+    return True

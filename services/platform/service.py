@@ -26,8 +26,20 @@ seat has not had yet go out at once), else lets the watchdog park. An instance t
 takes control by itself: only ``use`` or a failover changes who is followed (the platform is
 the one authority; its term is in every state message).
 
-Control operations: ``arm``, ``disarm``, ``estop``, ``reset``, ``use`` {instance}, ``tune``.
-SIGUSR1 is a local e-stop on the box (no network needed).
+Control operations: ``arm``, ``disarm``, ``park``, ``estop``, ``reset``, ``use`` {instance},
+``reconnect`` {confirm}, ``tune``. SIGUSR1 is a local e-stop on the box (no network needed).
+
+The serial port: opening it resets a stock SMC3 (the UNO's DTR line), and after its bootloader
+the firmware drives every motor to mid-travel at full power. So the port is opened only at the
+service's start (within ``port_wait_s``, and said loudly), kept open for the service's life, and
+never reopened by the service itself: a link fault latches FAULT and the port stays closed until
+the operator's ``reconnect`` (which says what the seat will do). A process restarted after its
+predecessor died with the port open (launcher, systemd) does not open it either (see
+``port_claim``). Whatever the port did, the first targets after an open hold the seat where it is
+measured.
+
+Command sources are named by the key they arrive on (``cueing/<instance>/command``), never by
+the payload, and at most ``MAX_SOURCES`` are tracked.
 
 **A real rig needs a hardwired emergency stop that cuts motor power.** This service's e-stop is
 a controlled stop in software. Stock SMC3 firmware holds its last target for 15 s and never
@@ -36,6 +48,7 @@ parks by itself: if this process dies, the seat stays where it was last sent.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import threading
@@ -53,12 +66,20 @@ from drivesim.services.platform import smc3
 from drivesim.services.platform.core import CoreConfig, Mode, PlatformCore, PlatformState, Refusal
 from drivesim.services.platform.envelope import EnvelopeConfigError, EnvelopeLimits, PoseCommand
 from drivesim.services.platform.kinematics import KinematicsConfig, KinematicsConfigError, Pose
+from drivesim.services.platform.port_claim import PortClaim
 from drivesim.services.platform.serial_link import BAUDRATE, SerialLink
 
 log = logging.getLogger("drivesim.platform")
 
 DEFAULT_PORT = "/tmp/drivesim-smc3"  # where the embedded default's emulator links its pty
-STOP_PARK_BUDGET_NS = 900_000_000
+STOP_PARK_MAX_S = 15.0  # a park at stop runs to the end, within this (from 9° at 3°/s: ~4 s)
+OPEN_WARNING = (
+    "opening {port}: a stock SMC3 (Arduino UNO) resets when its port opens and, after its "
+    "bootloader, drives every motor to mid-travel at full power before drivesim can hold it. "
+    "Nobody should be seated when the platform service starts or reconnects, unless the board's "
+    "reset-on-open is disabled in hardware (docs/platform.md)."
+)
+MAX_SOURCES = 16  # cueing instances tracked at once: a flood of made-up names must not grow the table
 MAX_BACKLOG = 4  # unwritten frames of the followed instance before the newest jumps the queue
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
@@ -77,6 +98,7 @@ REFUSAL_HELP = {
     Refusal.MOVING: "the seat is still stopping; reset once it is still",
     Refusal.NOTHING_TO_RESET: "no fault or e-stop to reset",
 }
+_INSTANCE_IN_KEY = "/cueing/"
 
 
 @dataclass
@@ -91,6 +113,15 @@ class PlatformParams(Params):
                            min=200.0, max=2000.0, live=False)  # fmt: skip
     watchdog_ms: float = param(100.0, "no valid command for this long: park", unit="ms", min=20.0, max=200.0,
                                live=False)  # fmt: skip
+    port_wait_s: float = param(
+        15.0, "at start, how long to keep trying to open the serial port (the controller or the emulator may "
+        "still be starting); afterwards only 'drivesim platform reconnect' opens it", unit="s", min=0.0,
+        max=600.0, live=False,
+    )  # fmt: skip
+    claim_dir: str = param(
+        "", "folder of the file that tells a restarted platform its predecessor died with the port open "
+        "('' = $XDG_RUNTIME_DIR, /run/drivesim or /tmp)", live=False,
+    )  # fmt: skip
     active: str = param("study", "cueing instance followed at start")
     standby: str = param("", "cueing instance to fail over to ('' = park instead)")
     crossfade_s: float = param(1.0, "duration of a switch between cueing instances", unit="s", min=0.0, max=10.0)
@@ -162,6 +193,10 @@ class PlatformService(Core):
         self.config = p.core_config()
         self.core: PlatformCore | None = None
         self.link = SerialLink(p.serial_port, baudrate=p.baudrate, timeout_s=0.0)
+        self.claim: PortClaim | Any = PortClaim(p.serial_port, p.claim_dir or None)  # replaceable in tests
+        self._open_until_ns = 0  # at start: keep trying to open the port until then
+        self._port_opened = False  # opened once in this process (after that only the operator reopens)
+        self._next_open_ns = 0
         self._tick_ns = round(1e9 / p.tick_hz)
         self._next_tick = 0
         self._state_period_ns = round(1e9 / p.state_rate_hz)
@@ -202,7 +237,10 @@ class PlatformService(Core):
     def outputs(self) -> dict[str, Output]:
         # The state is recorded and must not be dropped, but this loop runs the watchdog: its
         # puts (which block on a congested link) go out from a thread of their own.
-        return {"state": Output("platform_state", own_thread=True), "events": Output("platform_events")}
+        return {
+            "state": Output("platform_state", own_thread=True),
+            "events": Output("platform_events", own_thread=True),
+        }
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -210,33 +248,53 @@ class PlatformService(Core):
         self.core = PlatformCore(self.config, now_ns)
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGUSR1, lambda *_: self._estop_requested.set())
-        if self.link.open():
-            self._link_was_ok = True
-            log.info("serial port %s open", self.p.serial_port)
+        self.core.link_ok = False
+        orphaned = self.claim.orphaned_by()
+        if orphaned is not None:
+            # Restarted after a crash (launcher, systemd): the seat may be occupied and tilted.
+            self.last_error = (
+                f"serial port {self.p.serial_port} left open by a platform process that ended (pid {orphaned}); "
+                "not opening it by itself: check the seat, then 'drivesim platform reconnect'"
+            )
+            log.error("%s", self.last_error)
         else:
-            # Not yet there at boot (the box is still powering up, or the emulator starting):
-            # no motion is possible and arming is refused, but nothing to latch either.
-            log.warning("serial port %s: %s; retrying", self.p.serial_port, self.link.fault)
-            self.core.link_ok = False
-            self.last_error = f"serial: {self.link.fault}"
+            log.warning(OPEN_WARNING.format(port=self.p.serial_port))
+            self._open_until_ns = now_ns + round(self.p.port_wait_s * 1e9)
+            self._try_open(now_ns)
         self._next_tick = now_ns
         return self._drain_transitions(self.core.step(now_ns, None))
 
+    def _try_open(self, now_ns: int) -> bool:
+        core = self.core
+        assert core is not None
+        if not self.link.open():
+            self.last_error = f"serial: {self.link.fault}"
+            return False
+        self.claim.claim()
+        self._port_opened = self._link_was_ok = True
+        self._open_until_ns = 0
+        self.last_error = ""
+        core.link_restored(now_ns)
+        log.info("serial port %s open (HUPCL cleared: %s)", self.p.serial_port, self.link.hupcl_cleared)
+        return True
+
     def stop(self, now_ns: int) -> list[tuple[str, Message]]:
         # Stock firmware would hold the last target: park before letting go. No more commands
-        # are taken, so the core's watchdog parks at its fast rate (≤ 10°/s). This loop runs in
-        # real time on purpose (the seat moves in real time); it is bounded so the launcher's
-        # 2 s stop holds — a seat still tilted then stays there, as the docs warn.
+        # are taken, so the core's watchdog parks a following seat at its fast rate (≤ 10°/s);
+        # a park already running (an operator's, ≤ 3°/s) goes on as it is. This loop runs in
+        # real time on purpose (the seat moves in real time), and it is never cut short while
+        # the seat is still on its way down (bounded only by STOP_PARK_MAX_S).
         out: list[tuple[str, Message]] = []
         core = self.core
         if core is not None and core.mode in (Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING):
-            deadline = time.monotonic_ns() + STOP_PARK_BUDGET_NS
+            deadline = time.monotonic_ns() + round(STOP_PARK_MAX_S * 1e9)
             while core.mode in (Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING) and time.monotonic_ns() < deadline:
                 time.sleep(self._tick_ns / 1e9)
                 out.extend(self._tick(time.monotonic_ns(), None))
-            if core.mode is not Mode.PARKED:
+            if core.mode in (Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING):
                 log.warning("stopped before the seat was parked (mode %s)", core.mode.value)
         self.link.close()
+        self.claim.release()
         return out
 
     def next_wakeup_ns(self, now_ns: int) -> int | None:
@@ -248,11 +306,57 @@ class PlatformService(Core):
     # -- the step ----------------------------------------------------------------------------
 
     def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
+        try:
+            return self._step(now_ns, inbox)
+        except Exception as exc:
+            # Whatever went wrong in this loop, the seat must not be left to the firmware's hold:
+            # the core parks it (if it moves) and latches; its own ticks keep running here.
+            self.counters.add("step_errors")
+            self.last_error = f"step: {type(exc).__name__}: {exc}"
+            log.exception("platform step failed; parking")
+            core = self.core
+            if core is None:
+                return []
+            core.internal_error(now_ns, self.last_error)
+            try:
+                return self._tick(now_ns, None)
+            except Exception:
+                log.exception("platform tick failed too")
+                return self._drain_transitions(core.step(now_ns, None))
+
+    def _source(self, key: str) -> tuple[str, _Source] | None:
+        """The source named by the key (``.../cueing/<instance>/command``); None when the table is full."""
+        start = key.find(_INSTANCE_IN_KEY)
+        name = key[start + len(_INSTANCE_IN_KEY) :].split("/", 1)[0] if start >= 0 else ""
+        src = self.sources.get(name)
+        if src is not None:
+            return name, src
+        if len(self.sources) >= MAX_SOURCES and not self._evict_source():
+            self.counters.add("commands_source_table_full")
+            return None
+        src = self.sources[name] = _Source()
+        return name, src
+
+    def _evict_source(self) -> bool:
+        """Make room by forgetting the longest-silent instance that is neither followed nor standby."""
+        keep = {self.active, self.p.standby, self._fade_from}
+        candidates = [(s.recv_ns, n) for n, s in self.sources.items() if n not in keep]
+        if not candidates:
+            return False
+        del self.sources[min(candidates)[1]]
+        return True
+
+    def _step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
         assert self.core is not None
         self._now_ns = now_ns
         for item in inbox.queued("commands"):
             msg: PlatformCommand = item.msg
-            src = self.sources.setdefault(msg.instance, _Source())
+            found = self._source(item.key)
+            if found is None:
+                continue
+            name, src = found
+            if msg.instance != name:
+                self.counters.add("commands_instance_mismatch")  # the key names the source, not the payload
             if msg.frame <= src.frame:
                 self.counters.add("commands_out_of_order")
                 continue
@@ -285,7 +389,14 @@ class PlatformService(Core):
     def alive_changed(self, service: str, instance: str, alive: bool, now_ns: int) -> None:
         if service != "cueing":
             return
-        src = self.sources.setdefault(instance, _Source())
+        src = self.sources.get(instance)
+        if src is None:
+            if not alive:
+                return
+            found = self._source(f"{_INSTANCE_IN_KEY}{instance}/command")
+            if found is None:
+                return
+            src = found[1]
         src.alive = alive
         if not alive and instance == self.active:
             self._failover(now_ns, f"cueing/{instance} vanished")
@@ -369,12 +480,11 @@ class PlatformService(Core):
         if self.link.is_open:
             return
         if self._link_was_ok:
-            self._lost_link(now_ns)
-        if self.link.reconnect():
-            self._link_was_ok = True
-            self.last_error = ""
-            core.link_restored(now_ns)
-            log.warning("serial port %s reopened; re-arm needed before any motion", self.p.serial_port)
+            self._lost_link(now_ns)  # latched; the port stays closed until the operator reconnects
+        elif not self._port_opened and now_ns < self._open_until_ns and now_ns >= self._next_open_ns:
+            # Still in the start-up window (the controller or the emulator was not there yet).
+            self._next_open_ns = now_ns + 200_000_000
+            self._try_open(now_ns)
 
     def _lost_link(self, now_ns: int) -> None:
         core = self.core
@@ -384,7 +494,10 @@ class PlatformService(Core):
         self.last_error = f"serial: {detail}"
         self.counters.add("serial_faults")
         core.link_fault(now_ns, detail)
-        log.error("serial link lost: %s", detail)
+        # Closed for good: reopening is the operator's decision (reconnect). The claim stays, so a
+        # process restarted after this one does not reopen it either.
+        self.link.close()
+        log.error("serial link lost: %s; the port stays closed until 'drivesim platform reconnect'", detail)
 
     # -- selection, crossfade, failover --------------------------------------------------------
 
@@ -522,7 +635,7 @@ class PlatformService(Core):
         core = self.core
         assert core is not None
         # The transitions these cause are published with the next tick (within 1/tick_hz).
-        if op in ("arm", "disarm", "reset"):
+        if op in ("arm", "disarm", "reset", "park"):
             refusal = getattr(core, op)(now_ns)
             if refusal is not None:
                 raise ControlError(f"{op} refused: {refusal.value} ({REFUSAL_HELP[refusal]})")
@@ -532,41 +645,127 @@ class PlatformService(Core):
             return {"mode": core.mode.value}
         if op == "use":
             instance = str(args.get("instance", ""))
-            src = self.sources.get(instance)
-            if src is None or src.pose is None or not src.alive:
-                raise ControlError(f"cueing/{instance} is not publishing; start it before switching to it")
-            if now_ns - src.recv_ns > 500_000_000:
-                raise ControlError(f"cueing/{instance} has been silent for {(now_ns - src.recv_ns) / 1e9:.1f} s")
+            self._check_followable(instance, now_ns)
             self.switch_to(instance, now_ns, "operator request")
             return {"active": self.active, "term": self.term}
+        if op == "reconnect":
+            return self._reconnect(args, now_ns)
         if op == "tune":
             return self._tune(args)
         if op == "state":
             return {"mode": core.mode.value, "active": self.active, "term": self.term}
-        raise ControlError(f"unknown operation {op!r}; platform knows arm, disarm, estop, reset, use, tune, state")
+        raise ControlError(
+            f"unknown operation {op!r}; platform knows arm, disarm, park, estop, reset, use, reconnect, tune, state"
+        )
 
-    def _tune(self, args: dict[str, Any]) -> dict[str, Any]:
-        """Write PID gains, PWM limits, clip/cutoff and dead zone to the firmware (and save them)."""
+    def _check_followable(self, instance: str, now_ns: int) -> None:
+        """Only an instance that is live and publishing may be followed (``use`` and ``active``)."""
+        src = self.sources.get(instance)
+        if src is None or src.pose is None or not src.alive:
+            raise ControlError(f"cueing/{instance} is not publishing; start it before switching to it")
+        if now_ns - src.recv_ns > 500_000_000:
+            raise ControlError(f"cueing/{instance} has been silent for {(now_ns - src.recv_ns) / 1e9:.1f} s")
+
+    def check_params(self, values: dict[str, Any], now_ns: int) -> None:
+        core = self.core
+        if "active" in values and core is not None and core.mode in _FOLLOWING:
+            # Mid-motion, 'active' is a switch like 'use': to an instance that is not there it
+            # would park the seat. At rest it only names who is followed after the next arm.
+            self._check_followable(str(values["active"]), now_ns)
+
+    def _reconnect(self, args: dict[str, Any], now_ns: int) -> dict[str, Any]:
+        """Open the serial port again: the operator's decision, told what the seat will do."""
+        if self.link.is_open:
+            raise ControlError("the serial port is open; nothing to reconnect")
+        if args.get("confirm") is not True:
+            raise ControlError(
+                OPEN_WARNING.format(port=self.p.serial_port) + " The seat is then held where it is measured."
+                " Repeat with confirm (drivesim platform reconnect --yes)."
+            )
+        if not self._try_open(now_ns):
+            raise ControlError(f"could not open {self.p.serial_port}: {self.link.fault}")
         core = self.core
         assert core is not None
-        if core.mode in (Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING):
-            raise ControlError("tune only while the seat is still (silent, parked, fault or e-stop)")
+        latched = core.mode in (Mode.FAULT, Mode.ESTOP)
+        return {
+            "link": "open",
+            "mode": core.mode.value,
+            "seat": "held where it is measured once the controller answers"
+            + ("; the fault is still latched: reset, then arm" if latched else "; arm to move"),
+        }
+
+    def _tune(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Write PID gains, PWM limits, clip/cutoff and dead zone to the firmware, read them back,
+        and save them to EEPROM only if asked (``save`` true) and they read back as written."""
+        core = self.core
+        assert core is not None
+        if core.mode not in (Mode.SILENT, Mode.PARKED):
+            raise ControlError(
+                f"tune only while the seat is silent or parked (now {core.mode.value}); disarm or reset first"
+            )
         values = dict(args)
         motors = values.pop("motors", [1, 2, 3])
-        save = bool(values.pop("save", False))
-        if not isinstance(motors, list) or not all(m in (1, 2, 3) for m in motors):
+        save = values.pop("save", False)
+        if not isinstance(save, bool):
+            raise ControlError(f"save must be true or false, got {save!r}")
+        if not isinstance(motors, list) or not motors or not all(m in (1, 2, 3) for m in motors):
             raise ControlError("motors must be a list of 1, 2, 3")
         try:
             tuning = smc3.MotorTuning(**values)
         except (TypeError, ValueError) as exc:
             raise ControlError(f"bad tuning: {exc}") from None
-        frames = b"".join(smc3.encode_tuning(m, tuning) for m in motors)
-        if save:
-            frames += smc3.SAVE_EEPROM
-        if not self.link.is_open or not self.link.write(frames):
+        if tuning.pwm_min > tuning.pwm_max:
+            raise ControlError(f"pwm_min {tuning.pwm_min} is above pwm_max {tuning.pwm_max}")
+        if tuning.cutoff_min >= tuning.clip_min:
+            raise ControlError(
+                f"cutoff_min {tuning.cutoff_min} must be below clip_min {tuning.clip_min}: the cut-off band must "
+                "be wider than the clip band, or a target at the clip edge disables its motor"
+            )
+        assumed = self.config.firmware_clip_min
+        if tuning.clip_min > assumed:
+            raise ControlError(
+                f"clip_min {tuning.clip_min} is narrower than the {assumed} the platform keeps its targets inside "
+                "(kinematics, firmware_clip_min): the firmware would clamp targets the envelope allows"
+            )
+        if not self.link.is_open:
             raise ControlError("the serial link is down")
+        core.parameter_replies.clear()
+        frames = b"".join(smc3.encode_tuning(m, tuning) + smc3.encode_tuning_reads(m) for m in motors)
+        if not self.link.write(frames):
+            raise ControlError("the serial link is down")
+        read_back = self._await_parameters(motors, timeout_s=0.5)
+        wrong = {m: t for m, t in read_back.items() if t != tuning}
+        if len(read_back) < len(motors) or wrong:
+            missing = [m for m in motors if m not in read_back]
+            raise ControlError(
+                "tuning did not read back as written"
+                + (f"; no answer for motors {missing}" if missing else "")
+                + "".join(f"; motor {m} holds {t}" for m, t in wrong.items())
+                + ": nothing saved"
+            )
+        if save and not self.link.write(smc3.SAVE_EEPROM):
+            raise ControlError("the serial link went down before saving")
         fields = tuning.__dataclass_fields__
-        return {"motors": motors, "saved": save, "sent": {k: getattr(tuning, k) for k in fields}}
+        return {"motors": motors, "saved": save, "verified": True, "sent": {k: getattr(tuning, k) for k in fields}}
+
+    def _await_parameters(self, motors: list[int], timeout_s: float) -> dict[int, smc3.MotorTuning]:
+        """Read the port until every motor's parameters have answered (the seat is still: only
+        SILENT or PARKED come here, so the short wait holds no motion)."""
+        core = self.core
+        assert core is not None
+        deadline = time.monotonic() + timeout_s
+        found: dict[int, smc3.MotorTuning] = {}
+        while True:
+            data = self.link.read()
+            if data:
+                core.feed_serial(time.monotonic_ns(), data)
+            for m in motors:
+                if m not in found:
+                    with contextlib.suppress(smc3.Smc3Error, ValueError):
+                        found[m] = smc3.decode_tuning(m, core.parameter_replies)
+            if len(found) == len(motors) or time.monotonic() >= deadline:
+                return found
+            time.sleep(0.002)
 
     def params_changed(self, changed: dict[str, Any]) -> None:
         if "active" in changed:
@@ -581,6 +780,7 @@ class PlatformService(Core):
             "term": self.term,
             "standby": self.p.standby,
             "link_ok": self.link.is_open,
+            "port_opens": self.link.opens,
             "sources": {k: {"frame": v.frame, "alive": v.alive} for k, v in self.sources.items()},
             "frames_sent": core.frames_sent if core else 0,
             "limits": self.config.limits.fingerprint(),

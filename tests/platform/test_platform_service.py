@@ -92,6 +92,16 @@ def arm_and_wait_active(bus: Bus) -> None:
     arm_until_active(bus, 20.0)
 
 
+def platform_detail(bus: Bus) -> dict:
+    res = bus.query("status", service="platform", instance="main")
+    assert res.replies, "the platform did not answer status"
+    return dict(res.replies[0][1].detail)
+
+
+def _answers(bus: Bus) -> bool:
+    return bool(bus.query("status", service="platform", instance="main").replies)
+
+
 def emulator_targets(bus: Bus) -> int:
     res = bus.query("status", service="emulator", instance="main")
     return int(res.replies[0][1].detail["target_frames"])
@@ -127,9 +137,18 @@ def test_unplug_faults_within_50_ms_and_replug_needs_rearm(stack: tuple[Rig, Bus
     assert (fault.stamp_ns - t0) / 1e6 <= 50.0, (fault.stamp_ns - t0) / 1e6
 
     assert control(bus, "emulator", "replug").ok
+    opens = platform_detail(bus)["port_opens"]
     state = bus.subscriber("platform_state", "latest")
-    assert wait_until(lambda: (s := state.latest()) is not None and s.msg.link_ok, 10.0)
+    # The port is back, but reopening it would reset a stock SMC3 (drive to mid-travel): the
+    # platform never does that by itself. Commands keep coming: none of them may move the seat.
     before = emulator_targets(bus)
+    time.sleep(1.5)
+    assert platform_detail(bus)["port_opens"] == opens and not platform_detail(bus)["link_ok"]
+    assert emulator_targets(bus) == before
+    refused = control(bus, "platform", "reconnect")
+    assert not refused.ok and "mid-travel" in refused.error  # it says what the seat will do
+    assert control(bus, "platform", "reconnect", confirm=True).ok
+    assert wait_until(lambda: (s := state.latest()) is not None and s.msg.link_ok, 10.0)
     time.sleep(1.0)  # commands keep coming for a second: none of them may move the seat
     assert emulator_targets(bus) == before
     assert control(bus, "platform", "arm").ok is False  # fault latched: reset first
@@ -157,6 +176,12 @@ def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig,
     assert abs(held[0] - 512) > 40  # the firmware holds the tilted seat
 
     rig.drivesim("run", "platform", "--set", f'serial_port="{link}"')
+    # Restarted after a crash: the port its predecessor held stays closed until the operator
+    # reconnects (a stock SMC3 would reset on the open, with someone maybe seated).
+    assert wait_until(lambda: _answers(bus), 20.0)
+    time.sleep(0.5)
+    assert platform_detail(bus)["port_opens"] == 0 and not platform_detail(bus)["link_ok"]
+    assert control(bus, "platform", "reconnect", confirm=True).ok
     before = emulator_targets(bus)
     arm_and_wait_active(bus)
     res = bus.query("status", service="emulator", instance="main")

@@ -168,8 +168,22 @@ def build(
     else:
         core = PlatformService(p, instance)
         core.link = PlantLink(clock, core.config.kinematics)
+        core.claim = UnclaimedPort()
     core.clock = clock
     return core
+
+
+class UnclaimedPort:
+    """The replay's port was never held by a process that died (and leaves no claim file)."""
+
+    def orphaned_by(self) -> int | None:
+        return None
+
+    def claim(self) -> None:
+        pass
+
+    def release(self) -> None:
+        pass
 
 
 def start(core: Core, now_ns: int) -> list[tuple[str, Message]]:
