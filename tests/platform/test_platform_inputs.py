@@ -1,0 +1,254 @@
+"""What the platform service accepts from the bus and from the operator, checked where it enters:
+the source of a command is the key it came on, the source table is bounded, a switch to an
+instance that is not there is refused (``use`` and ``params.set active`` alike), ``tune`` only on a
+still seat with consistent values that it reads back, and an exception in the loop parks.
+
+The service runs in-process on a manual clock against the replay's ideal controller (an SMC3
+that answers every poll), so each rule is tested at the service's own entry points."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivesim.common.bus import Received
+from drivesim.common.clock import ManualClock
+from drivesim.common.config import ConfigError
+from drivesim.common.messages import PlatformCommand, PlatformMode, Pose
+from drivesim.common.runtime import ControlError, Inbox
+from drivesim.common.topics import topic
+from drivesim.services.platform import smc3
+from drivesim.services.platform.service import MAX_SOURCES, PlatformParams, PlatformService
+from tests.replay.stack import PlantLink, UnclaimedPort
+
+RIG = "unit"
+PERIOD_NS = round(1e9 / 90)
+
+
+def command_key(instance: str) -> str:
+    return topic("platform_command").key_for(RIG, instance=instance)
+
+
+class Harness:
+    def __init__(self, **params: object) -> None:
+        self.clock = ManualClock(0)
+        self.svc = PlatformService(PlatformParams.from_mapping(dict(params)), "main")
+        self.svc.link = PlantLink(self.clock, self.svc.config.kinematics)
+        self.svc.claim = UnclaimedPort()
+        self.svc.clock = self.clock
+        self.frames: dict[str, int] = {}
+        self.svc.start(self.clock.now_ns())
+
+    @property
+    def mode(self) -> PlatformMode:
+        assert self.svc.core is not None
+        return self.svc.core.mode
+
+    def step(self, commands: list[tuple[str, PlatformCommand]] = ()) -> list:  # type: ignore[assignment]
+        self.clock.advance(PERIOD_NS)
+        now = self.clock.now_ns()
+        inbox = Inbox()
+        inbox.put_queued("commands", [Received(msg, key, now, 0) for key, msg in commands])
+        return self.svc.step(now, inbox)
+
+    def command(self, key_instance: str, pitch: float = 0.0, payload_instance: str | None = None):
+        frame = self.frames[key_instance] = self.frames.get(key_instance, 0) + 1
+        msg = PlatformCommand(
+            frame=frame,
+            pose=Pose(pitch=pitch, roll=0.0, yaw=0.0),
+            instance=payload_instance if payload_instance is not None else key_instance,
+            algorithm="test",
+        )
+        return command_key(key_instance), msg
+
+    def run(self, seconds: float, *instances: str, pitch: float = 0.0) -> None:
+        for _ in range(round(seconds * 90)):
+            self.step([self.command(i, pitch) for i in instances])
+
+    def engage(self, instance: str = "study") -> None:
+        self.run(0.6, instance)  # the firmware version is asked every 0.5 s until answered twice
+        self.svc.control("arm", {}, self.clock.now_ns())
+        for _ in range(90 * 15):
+            self.step([self.command(instance)])
+            if self.mode is PlatformMode.ACTIVE:
+                return
+        raise AssertionError(f"never active: {self.mode}")
+
+
+@pytest.fixture
+def rig() -> Iterator[Harness]:
+    h = Harness()
+    yield h
+    h.svc.link.close()
+
+
+def test_the_key_names_the_source_not_the_payload(rig: Harness) -> None:
+    rig.engage("study")
+    svc = rig.svc
+    # Another instance claiming to be "study" in its payload: not followed.
+    for _ in range(90):
+        rig.step([rig.command("study", 0.0), rig.command("other", math.radians(5.0), payload_instance="study")])
+    assert svc.core is not None
+    assert abs(svc.core.commanded_pose[0]) < 1e-9
+    assert svc.counters.get("commands_instance_mismatch") >= 90
+    assert set(svc.sources) == {"study", "other"}
+
+
+def test_the_source_table_is_bounded(rig: Harness) -> None:
+    rig.engage("study")
+    for n in range(5 * MAX_SOURCES):
+        rig.step([rig.command("study"), rig.command(f"junk{n}")])
+    assert len(rig.svc.sources) <= MAX_SOURCES and "study" in rig.svc.sources
+    assert rig.mode is PlatformMode.ACTIVE
+
+
+def test_params_set_active_to_a_missing_instance_is_refused_mid_motion(rig: Harness) -> None:
+    rig.engage("study")
+    with pytest.raises(ControlError, match="not publishing"):
+        rig.svc.check_params({"active": "nonexistent"}, rig.clock.now_ns())
+    rig.run(0.5, "study")
+    assert rig.mode is PlatformMode.ACTIVE and rig.svc.active == "study"
+
+
+def test_params_set_active_through_the_shell_is_refused_and_not_stored() -> None:
+    # The same rule through the shell's params.set path (check_params runs before the update).
+    from drivesim.common.messages import ControlRequest
+    from drivesim.common.runtime import ServiceShell
+
+    h = Harness()
+    h.engage("study")
+    shell = ServiceShell.__new__(ServiceShell)  # only _handle is used: no bus needed
+    shell.core, shell.service = h.svc, "platform"
+    shell.counters = h.svc.counters
+    reply = shell._handle(ControlRequest(op="params.set", args={"active": "ghost"}), h.clock.now_ns())
+    assert not reply.ok and "not publishing" in reply.error
+    assert h.svc.p.active == "study"
+
+
+def _to_fault(h: Harness) -> None:
+    h.engage("study")
+    assert h.svc.core is not None
+    h.svc.core.estop(h.clock.now_ns())
+    h.run(0.5, "study")
+    assert h.mode is PlatformMode.ESTOP
+
+
+def test_tune_only_on_a_still_seat(rig: Harness) -> None:
+    rig.engage("study")
+    with pytest.raises(ControlError, match="silent or parked"):
+        rig.svc.control("tune", {"kp": 1.2}, rig.clock.now_ns())
+    assert rig.svc.core is not None
+    rig.svc.core.estop(rig.clock.now_ns())
+    rig.run(0.5, "study")
+    with pytest.raises(ControlError, match="silent or parked"):
+        rig.svc.control("tune", {"kp": 1.2}, rig.clock.now_ns())
+
+
+@pytest.mark.parametrize(
+    ("values", "error"),
+    [
+        ({"cutoff_min": 100, "clip_min": 100}, "cutoff_min"),
+        ({"cutoff_min": 120, "clip_min": 90}, "cutoff_min"),
+        ({"clip_min": 130}, "narrower"),
+        ({"pwm_min": 120, "pwm_max": 100}, "pwm_min"),
+        ({"save": "no"}, "save must be true or false"),
+        ({"save": 1}, "save must be true or false"),
+        ({"motors": []}, "motors"),
+    ],
+)
+def test_tune_refuses_inconsistent_values(rig: Harness, values: dict, error: str) -> None:
+    rig.run(0.6, "study")
+    writes = rig.svc.link.bytes_written
+    with pytest.raises(ControlError, match=error):
+        rig.svc.control("tune", values, rig.clock.now_ns())
+    assert rig.svc.link.bytes_written == writes  # nothing reached the controller
+
+
+def test_tune_reads_back_and_saves_only_when_asked() -> None:
+    # A controller that keeps what it is told and answers parameter reads (the replay's ideal one
+    # does not know parameters: give it the firmware's parameter store).
+    h = Harness()
+    stored: dict[str, tuple[int, int]] = {}
+    saved: list[bytes] = []
+    forgets: set[str] = set()  # letters this controller does not keep
+    link = h.svc.link
+    plain_write = link.write
+
+    def write(data: bytes) -> bool:
+        for cmd, d1, d2 in smc3.decode_commands(data):
+            c = chr(cmd)
+            if c in smc3.PARAMETER_LETTERS:
+                stored[c] = (0, 0) if c in forgets else (d1, d2)
+            elif c == "r" and chr(d2) in stored:
+                link._replies += smc3.encode_frame(d2, *stored[chr(d2)])
+            elif c == "s":
+                saved.append(data)
+        return plain_write(data)
+
+    link.write = write
+    h.run(0.6, "study")
+    result = h.svc.control("tune", {"kp": 1.25, "motors": [1, 2]}, h.clock.now_ns())
+    assert result["verified"] and not result["saved"] and saved == []
+    assert stored["D"] == (0, 125) and stored["E"] == (0, 125) and "F" not in stored
+    result = h.svc.control("tune", {"kp": 1.3, "motors": [1], "save": True}, h.clock.now_ns())
+    assert result["saved"] and len(saved) == 1
+    # A controller that does not keep a value: the read-back differs, nothing is saved.
+    forgets.add("D")
+    with pytest.raises(ControlError, match="did not read back"):
+        h.svc.control("tune", {"kp": 1.4, "motors": [1], "save": True}, h.clock.now_ns())
+    assert len(saved) == 1
+
+
+def test_an_exception_in_the_step_parks_the_seat(rig: Harness) -> None:
+    rig.engage("study")
+    rig.run(2.0, "study", pitch=math.radians(4.0))
+    svc = rig.svc
+
+    def broken(now_ns: int):
+        raise ValueError("injected")
+
+    svc._next_command = broken
+    rig.run(3.0, "study", pitch=math.radians(4.0))
+    assert svc.core is not None
+    assert svc.counters.get("step_errors") > 0 and "injected" in svc.last_error
+    assert rig.mode is PlatformMode.FAULT
+    assert abs(svc.core.limited_pose[0]) < 1e-6  # parked, then latched
+
+
+FINITE_EXTREMES = st.one_of(
+    st.sampled_from([1e308, -1e308, 5e-324, -0.0, 1e6, -1e6, math.pi]),
+    st.floats(allow_nan=False, allow_infinity=False),
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(["study", "x" * 1000, "", "other"]), FINITE_EXTREMES, st.integers(-(2**63), 2**63 - 1)
+        ),
+        min_size=1,
+        max_size=40,
+    )
+)
+def test_any_well_typed_command_stream_keeps_the_seat_inside_the_envelope(batch) -> None:
+    h = Harness()
+    h.engage("study")
+    core = h.svc.core
+    assert core is not None
+    for instance, value, frame in batch:
+        msg = PlatformCommand(frame=frame, pose=Pose(pitch=value, roll=value, yaw=value), instance=instance,
+                              algorithm="x")  # fmt: skip
+        h.step([(command_key(instance or "study"), msg), h.command("study")])
+        pose = core.limited_pose
+        assert pose is not None and core.region.distance_outside(pose) <= 1e-9
+    h.svc.link.close()
+
+
+def test_config_refuses_a_negative_port_wait() -> None:
+    with pytest.raises(ConfigError):
+        PlatformParams.from_mapping({"port_wait_s": -1.0})
