@@ -12,6 +12,7 @@ Errors name the file, the line and the key::
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import os
 import re
@@ -178,6 +179,38 @@ class ZenohSection:
         return bool(self.certs)
 
 
+# Zenoh config paths that decide who may connect and what a link may do. The rig builds them
+# itself (common/bus.py: mode, endpoints, scouting off, mutual TLS, the router's ACL), so a
+# [zenoh] json5 override may neither set one nor replace a table that holds one: insert_json5
+# replaces a whole subtree with Zenoh's defaults (an override of "transport/link" drops TLS,
+# one of "listen" listens on every interface).
+ZENOH_SECURITY_PATHS = (
+    "mode",  # a peer on a secured rig would link past the router's ACL
+    "listen/endpoints",
+    "connect/endpoints",
+    "scouting",  # multicast and gossip: find and link to other nodes
+    "transport/link/tls",
+    "transport/link/protocols",
+    "transport/auth",
+    "access_control",
+    "adminspace",  # its write permission lets others change this node's config
+    "namespace",  # moves every key out of what the ACL was written for
+    "plugins",
+    "plugins_loading",
+)
+
+
+def json5_security_path(path: str) -> str:
+    """The security setting an override of ``path`` would set or replace, or ''."""
+    parts = [p for p in path.split("/") if p]
+    for guarded in ZENOH_SECURITY_PATHS:
+        g = guarded.split("/")
+        n = min(len(parts), len(g))
+        if parts[:n] == g[:n]:  # the setting itself, inside it, or a table that holds it
+            return guarded
+    return ""
+
+
 @dataclass
 class RigConfig:
     rig: str = DEFAULT_RIG
@@ -233,11 +266,29 @@ def endpoint_host(endpoint: str) -> str:
     return rest.rpartition(":")[0].strip("[]") if ":" in rest else rest
 
 
+def is_loopback_host(host: str) -> bool:
+    """Is ``host`` this machine's loopback, judged by address, never by how the name starts?
+
+    IP literals (``127.0.0.1``, ``::1``, ``[::1]``, ``::ffff:127.0.0.1``) are parsed; of the
+    names only ``localhost`` itself counts (RFC 6761 reserves it for loopback). Any other
+    name, ``127.evil.example`` included, may resolve anywhere and is not loopback.
+    """
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if host.lower() == "localhost":
+        return True
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    mapped = ip.ipv4_mapped if isinstance(ip, ipaddress.IPv6Address) else None
+    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
+
+
 def is_loopback(endpoint: str) -> bool:
     if endpoint.startswith("unixsock-stream/"):
         return True
-    host = endpoint_host(endpoint)
-    return host == "localhost" or host == "::1" or host.startswith("127.")
+    return is_loopback_host(endpoint_host(endpoint))
 
 
 def check_link_security(z: ZenohSection, endpoint: str, key: str) -> None:
@@ -313,8 +364,18 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
             elif key == "lease_ms":
                 if isinstance(value, bool) or not isinstance(value, int) or not 100 <= value <= 60000:
                     raise ConfigError("expected an integer from 100 to 60000", path)
-            elif key == "json5" and not isinstance(value, dict):
-                raise ConfigError("expected a table of Zenoh config paths", path)
+            elif key == "json5":
+                if not isinstance(value, dict):
+                    raise ConfigError("expected a table of Zenoh config paths", path)
+                for zpath in value:
+                    guarded = json5_security_path(str(zpath))
+                    if guarded:
+                        raise ConfigError(
+                            f"overrides Zenoh's {guarded!r}, a security setting the rig builds itself "
+                            "(endpoints, scouting, mode, TLS, authentication, access control); remove it here "
+                            "and use [zenoh] router, listen and certs instead",
+                            f"{path}.{zpath}",
+                        )
             elif key == "certs":
                 if not isinstance(value, str) or not value:
                     raise ConfigError("expected the folder made by drivesim certs init", path)
@@ -322,7 +383,7 @@ def parse_rig(text: str, source: str = "<string>") -> RigConfig:
                 if not folder.is_absolute() and source not in ("<string>", "<built-in defaults>"):
                     value = str(Path(source).resolve().parent / folder)
         except ConfigError as exc:
-            raise fail(exc.reason, path) from None
+            raise fail(exc.reason, exc.key or path) from None
         setattr(cfg.zenoh, key, value)
     for key, endpoints in (("router", [cfg.zenoh.router]), ("listen", cfg.zenoh.listen)):
         for endpoint in endpoints:
@@ -404,7 +465,7 @@ def locate_key(text: str, dotted: str) -> int | None:
     table: list[str] = []
     best: int | None = None
     header_re = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
-    key_re = re.compile(r"^\s*([A-Za-z0-9_\-\.\"' ]+?)\s*=")
+    key_re = re.compile(r"^\s*([A-Za-z0-9_\-\.\"'/ ]+?)\s*=")  # '/': Zenoh paths in [zenoh.json5]
     for lineno, line in enumerate(text.splitlines(), start=1):
         h = header_re.match(line)
         if h:

@@ -146,3 +146,94 @@ def test_relative_folders_and_protocol_files_in_a_rig_file_are_relative_to_it(
     assert Path(cfg.services["experiment"]["results_dir"]).resolve() == (tmp_path / "shared" / "results").resolve()
     assert Path(cfg.services["experiment"]["protocol"]).resolve() == (rig_dir / "protocols" / "short.toml").resolve()
     assert load_rig(rig_dir / "shipped.toml").services["experiment"]["protocol"] == "study"  # a shipped name
+
+
+# ---------------------------------------------------------------- loopback and json5 overrides
+
+
+@pytest.mark.parametrize(
+    ("host", "loopback"),
+    [
+        ("127.0.0.1", True),
+        ("127.8.9.10", True),  # all of 127.0.0.0/8 is loopback
+        ("localhost", True),  # the literal name only (RFC 6761)
+        ("LOCALHOST", True),
+        ("::1", True),
+        ("[::1]", True),
+        ("::ffff:127.0.0.1", True),  # IPv4-mapped loopback
+        ("127.evil.example", False),  # a name that merely starts like a loopback address
+        ("127.0.0.1.nip.io", False),
+        ("localhost.evil.example", False),
+        ("evil-localhost", False),
+        ("0.0.0.0", False),  # every interface
+        ("::", False),
+        ("10.0.0.1", False),
+        ("192.168.50.1", False),
+        ("::ffff:10.0.0.1", False),
+        ("128.0.0.1", False),
+        ("[::1", False),
+        ("", False),
+    ],
+)
+def test_loopback_is_judged_by_address(host: str, loopback: bool) -> None:
+    from drivesim.common.config import is_loopback, is_loopback_host
+
+    assert is_loopback_host(host) is loopback
+    if host and not host.startswith("["):
+        in_endpoint = f"[{host}]" if ":" in host else host
+        assert is_loopback(f"tcp/{in_endpoint}:7447") is loopback
+
+
+def test_a_plain_link_to_a_name_that_only_looks_like_loopback_is_refused() -> None:
+    with pytest.raises(ConfigError, match="leaves loopback without TLS") as err:
+        parse_rig('[zenoh]\nrouter = "tcp/127.evil.example:7447"\n', "r.toml")
+    assert err.value.line == 2
+    assert parse_rig('[zenoh]\nrouter = "tcp/[::1]:7447"\n', "r.toml").zenoh.router == "tcp/[::1]:7447"
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "listen/endpoints",
+        "connect/endpoints",
+        "listen",  # the table that holds the endpoints: replaced with Zenoh's every-interface default
+        "scouting/multicast/enabled",
+        "scouting/gossip/enabled",
+        "mode",
+        "transport/link/tls/enable_mtls",
+        "transport/link/tls",
+        "transport/link",  # replacing it drops the TLS block
+        "transport",
+        "transport/auth/usrpwd/user",
+        "transport/link/protocols",
+        "access_control",
+        "access_control/default_permission",
+        "adminspace/permissions/write",
+        "namespace",
+        "plugins_loading/enabled",
+        "/access_control",  # a leading slash is the same path
+    ],
+)
+def test_json5_overrides_may_not_touch_security_settings(path: str) -> None:
+    text = (
+        '[rig]\nname = "lab"\n\n[zenoh]\nlease_ms = 500\n\n'
+        f'[zenoh.json5]\n"connect/retry/period_init_ms" = 100\n"{path}" = true\n'
+    )
+    with pytest.raises(ConfigError, match="security setting") as err:
+        parse_rig(text, "rig.toml")
+    assert err.value.source == "rig.toml" and err.value.line == 9
+    assert err.value.key == f"zenoh.json5.{path}"
+    assert str(err.value).startswith(f"rig.toml:9: zenoh.json5.{path}: ")
+
+
+def test_allowed_json5_overrides_reach_zenoh() -> None:
+    import json
+
+    from drivesim.common.bus import zenoh_config
+
+    text = '[zenoh]\njson5 = { "transport/link/tx/batch_size" = 8192, "listen/timeout_ms" = 2000 }\n'
+    cfg = parse_rig(text, "rig.toml")
+    built = json.loads(str(zenoh_config(cfg.zenoh, "client")))
+    assert built["transport"]["link"]["tx"]["batch_size"] == 8192
+    assert built["listen"]["timeout_ms"] == 2000
+    assert built["scouting"]["multicast"]["enabled"] is False  # the rig's own settings stay
