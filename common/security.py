@@ -35,6 +35,21 @@ from drivesim.common.topics import ROOT, TOPICS, Kind, Topic
 
 ROUTER = "router"
 OPERATOR = "operator"
+VIEWER = "viewer"
+SERVER, CLIENT = "server", "client"
+
+# Which end of a TLS link each identity's certificate may be (its extended key usage). Only the
+# router listens for Zenoh links (on a secured rig every service is its client) and only the
+# viewer serves HTTPS (its pages beyond loopback) besides joining the router; every other
+# certificate may only connect, so a service's key taken from its host cannot pose as the router.
+_USAGE = {ROUTER: (SERVER,), VIEWER: (SERVER, CLIENT)}
+
+
+def certificate_usage(identity: str) -> tuple[str, ...]:
+    """``server`` and/or ``client``: what ``identity``'s certificate is issued for."""
+    return _USAGE.get(identity, (CLIENT,))
+
+
 ANYONE = "*"  # any authenticated identity (a certificate signed by the rig's CA)
 
 # Zenoh ACL message kinds (zenoh 1.10).

@@ -1,10 +1,16 @@
 """`drivesim certs init DIR` and `drivesim certs check DIR`: the rig's lab CA and certificates.
 
 One certificate per identity (CN = service name, plus ``router`` and ``operator``), all signed
-by a lab CA made here. Every certificate is good for both ends of a TLS link (serverAuth and
-clientAuth) and names every host of the rig file (``[hosts]``, the router's address) and
-loopback, so any identity can also serve. Keys are ECDSA P-256, written PKCS#8 with mode 0600.
-The crypto is the ``cryptography`` package's; nothing here is hand-rolled.
+by a lab CA made here. Each certificate's extended key usage says which end of a TLS link it may
+be (``common.security.certificate_usage``): the router's serves only (serverAuth), the viewer's
+serves its HTTPS pages and joins the router (serverAuth, clientAuth), every other one only
+connects (clientAuth). Only serving certificates name hosts: every host of the rig file
+(``[hosts]``, the router's address) and loopback. Keys are ECDSA P-256, written PKCS#8 with mode
+0600. The crypto is the ``cryptography`` package's; nothing here is hand-rolled.
+
+Each host gets only what its services need (``host_identities``): the operator's certificate,
+the one that may command the seat from a tool, goes to the router's host (the operator's PC),
+never to the box by the seat.
 
 ``check`` explains what is wrong with a folder: a missing identity, a certificate from another
 CA, an expired (or not yet valid) one, a key that does not belong to its certificate, a CN that
@@ -37,7 +43,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from drivesim.common.config import ConfigError, RigConfig, endpoint_host
-from drivesim.common.security import OPERATOR, ROUTER, cert_paths, rig_identities
+from drivesim.common.security import CLIENT, OPERATOR, ROUTER, SERVER, cert_paths, certificate_usage, rig_identities
 
 T = TypeVar("T")
 
@@ -76,8 +82,12 @@ def _cert_pem(cert: x509.Certificate) -> bytes:
     return cert.public_bytes(serialization.Encoding.PEM)
 
 
+EKU = {SERVER: ExtendedKeyUsageOID.SERVER_AUTH, CLIENT: ExtendedKeyUsageOID.CLIENT_AUTH}
+EKU_NAME = {SERVER: "serverAuth", CLIENT: "clientAuth"}
+
+
 def rig_addresses(cfg: RigConfig | None) -> list[str]:
-    """Names and addresses every certificate carries: loopback, the rig's hosts, the router's."""
+    """Names and addresses a serving certificate carries: loopback, the rig's hosts, the router's."""
     out = ["localhost", "127.0.0.1", "::1"]
     if cfg is not None:
         out += list(cfg.hosts.values())
@@ -141,7 +151,8 @@ def issue(
 ) -> x509.Certificate:
     key = ec.generate_private_key(ec.SECP256R1())
     start = not_before or _now() - datetime.timedelta(minutes=5)
-    cert = (
+    usage = certificate_usage(identity)
+    builder = (
         x509.CertificateBuilder()
         .subject_name(_name(identity))
         .issuer_name(ca_cert.subject)
@@ -150,13 +161,12 @@ def issue(
         .not_valid_before(start)
         .not_valid_after(start + datetime.timedelta(days=days))
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(_san(addresses), critical=False)
-        .add_extension(
-            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False
-        )
+        .add_extension(x509.ExtendedKeyUsage([EKU[u] for u in usage]), critical=False)
         .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
-        .sign(ca_key, hashes.SHA256())
     )
+    if SERVER in usage:  # a client is known by its CN; only a server is checked against the address dialled
+        builder = builder.add_extension(_san(addresses), critical=False)
+    cert = builder.sign(ca_key, hashes.SHA256())
     cert_path, key_path = cert_paths(str(folder), identity)
     _write(Path(key_path), _key_pem(key), private=True)
     _write(Path(cert_path), _cert_pem(cert))
@@ -300,14 +310,7 @@ def _check_identity(
         problems.append(f"not valid before {cert.not_valid_before_utc:%Y-%m-%d %H:%M} UTC (check this host's clock)")
     if _public_bytes(key.public_key()) != _public_bytes(cert.public_key()):
         problems.append(f"key mismatch: {key_path.name} is not the key of {cert_path.name}")
-    if _has(cert, x509.ExtendedKeyUsage):
-        eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
-        for usage, what in (
-            (ExtendedKeyUsageOID.CLIENT_AUTH, "clientAuth"),
-            (ExtendedKeyUsageOID.SERVER_AUTH, "serverAuth"),
-        ):
-            if usage not in eku:
-                problems.append(f"extended key usage lacks {what}")
+    problems.extend(_usage_problems(cert, identity))
     if address and not _names_address(cert, address):
         problems.append(f"does not name {address} (the router's address in the rig file): clients will refuse it")
     if problems:
@@ -315,6 +318,23 @@ def _check_identity(
     left = (cert.not_valid_after_utc - now).days
     note = f" — renew soon, {left} days left" if left < RENEW_WARNING_DAYS else ""
     return [Finding(identity, True, f"ok, expires {cert.not_valid_after_utc:%Y-%m-%d}{note}")]
+
+
+def _usage_problems(cert: x509.Certificate, identity: str) -> list[str]:
+    """An identity's certificate must say it may do what it does, and nothing more: a service's
+    certificate that may also serve (serverAuth, as certificates made before this rule did)
+    could pose as the router to anyone who trusts the rig's CA."""
+    if not _has(cert, x509.ExtendedKeyUsage):
+        return ["no extended key usage: it could be used for anything"]
+    eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    wanted = certificate_usage(identity)
+    out = [f"extended key usage lacks {EKU_NAME[u]}" for u in wanted if EKU[u] not in eku]
+    out += [
+        f"extended key usage also allows {EKU_NAME[u]}, which {identity} never needs"
+        for u in (SERVER, CLIENT)
+        if u not in wanted and EKU[u] in eku
+    ]
+    return out
 
 
 def _names_address(cert: x509.Certificate, address: str) -> bool:
@@ -412,15 +432,17 @@ def probe_router(
 
 
 def host_identities(cfg: RigConfig, host: str) -> list[str]:
-    """Identities a host of the rig's profile needs: its services', the router's, the operator's."""
+    """Identities a host of the rig's profile needs: its services'; on the router's host (the
+    operator's PC) also the router's and the operator's. The operator's key commands the seat
+    (arm, reset) from any tool, so it never goes to the box by the seat or another host."""
     from drivesim.services.launcher import load_profile
 
     profile = load_profile(cfg.profile)
     if host not in profile.hosts():
         raise ConfigError(f"profile {profile.name} has no host {host!r}; its hosts: {', '.join(profile.hosts())}")
-    names = {p.service for p in profile.processes if p.host == host} | {OPERATOR}
+    names = {p.service for p in profile.processes if p.host == host}
     if profile.router_host == host:
-        names.add(ROUTER)
+        names |= {ROUTER, OPERATOR}
     return sorted(names)
 
 
@@ -453,7 +475,7 @@ def cmd_init(args: argparse.Namespace) -> int:
     folder = Path(args.dir)
     issued = _readable(lambda: init(folder, identities, addresses, args.days))
     print(f"{folder}: CA ca.pem, certificates for {', '.join(issued)}")
-    print(f"every certificate names: {', '.join(dict.fromkeys(addresses))}")
+    print(f"serving certificates (router, viewer) name: {', '.join(dict.fromkeys(addresses))}")
     if cfg is not None and not args.identity:
         from drivesim.services.launcher import load_profile
 

@@ -6,6 +6,7 @@ import datetime
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -174,3 +175,172 @@ def test_check_finds_an_expired_certificate_and_a_router_that_does_not_name_its_
     found = problems(folder, ["physics", "router"], router_address="10.9.0.77")
     assert "expired on" in found["physics"]
     assert "does not name 10.9.0.77" in found["router"]
+
+
+# ---------------------------------------------------------------- what each certificate may do
+
+
+def _eku(folder: Path, identity: str) -> set[str]:
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((folder / f"{identity}.pem").read_bytes())
+    names = {x509.oid.ExtendedKeyUsageOID.SERVER_AUTH: "server", x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH: "client"}
+    return {names[oid] for oid in cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value}
+
+
+def _san(folder: Path, identity: str) -> list[str]:
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((folder / f"{identity}.pem").read_bytes())
+    try:
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return []
+    return [str(v) for v in san.get_values_for_type(x509.IPAddress)] + san.get_values_for_type(x509.DNSName)
+
+
+def test_only_the_router_and_the_viewer_may_serve(made: Path) -> None:
+    assert _eku(made, "router") == {"server"}  # it only listens
+    assert _eku(made, "viewer") == {"server", "client"}  # HTTPS pages, and a client of the router
+    for identity in set(IDS) - {"router", "viewer"}:
+        assert _eku(made, identity) == {"client"}, identity
+        assert _san(made, identity) == [], identity  # a client is known by its CN, it names no host
+    assert "10.9.0.1" in _san(made, "router") and "10.9.0.1" in _san(made, "viewer")
+
+
+def _issue_with(folder: Path, identity: str, usage: tuple[str, ...]) -> None:
+    """A certificate for ``identity`` with the given extended key usage, naming loopback (as a
+    server must), signed by the folder's CA: what a careless or older issuer would make."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    oid = {"server": x509.oid.ExtendedKeyUsageOID.SERVER_AUTH, "client": x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH}
+    ca_key = serialization.load_pem_private_key((folder / "ca.key").read_bytes(), None)
+    assert isinstance(ca_key, ec.EllipticCurvePrivateKey)
+    ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.UTC)
+    name = x509.Name([x509.NameAttribute(x509.oid.NameOID.COMMON_NAME, identity)])
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(ca.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=2))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([oid[u] for u in usage]), critical=False)
+        .add_extension(certs._san(certs.rig_addresses(None)), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    (folder / f"{identity}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    (folder / f"{identity}.key").write_bytes(certs._key_pem(key))
+
+
+def test_check_refuses_a_service_certificate_that_may_serve_and_a_router_one_that_may_not(
+    made: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "c"
+    shutil.copytree(made, folder)
+    _issue_with(folder, "platform", ("server", "client"))  # as every certificate was before
+    _issue_with(folder, "router", ("client",))
+    found: dict[str, str] = {}
+    for f in certs.check(folder, ["platform", "router", "cueing"]):
+        if not f.ok:
+            found[f.identity] = found.get(f.identity, "") + f.text + "\n"
+    assert "also allows serverAuth" in found["platform"]
+    assert "lacks serverAuth" in found["router"] and "also allows clientAuth" in found["router"]
+    assert "cueing" not in found
+
+
+def test_the_box_gets_no_operator_key() -> None:
+    from drivesim.common.config import parse_rig
+
+    rig = parse_rig(
+        '[rig]\nname = "lab"\nprofile = "two-host"\n[hosts]\npc = "10.9.0.1"\nbox = "10.9.0.2"\n'
+        '[zenoh]\nrouter = "tls/10.9.0.1:7447"\ncerts = "/etc/drivesim/certs"\n',
+        "rig.toml",
+    )
+    assert certs.host_identities(rig, "box") == ["emulator", "platform"]
+    pc = certs.host_identities(rig, "pc")
+    assert OPERATOR in pc and "router" in pc and "platform" not in pc
+
+
+def test_cli_lists_no_operator_files_for_the_box(made: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text(
+        '[rig]\nname = "lab"\nprofile = "two-host"\n[hosts]\npc = "10.9.0.1"\nbox = "10.9.0.2"\n'
+        '[zenoh]\nrouter = "tls/10.9.0.1:7447"\ncerts = "certs"\n'
+    )
+    done = subprocess.run(
+        [sys.executable, "-m", "drivesim.services.cli", "certs", "init", str(tmp_path / "ca"), "--config", str(rig)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    box = next(line for line in done.stdout.splitlines() if line.startswith("  box:")).split()[1:]
+    assert sorted(box) == ["ca.pem", "emulator.key", "emulator.pem", "platform.key", "platform.pem"]
+    pc = next(line for line in done.stdout.splitlines() if line.startswith("  pc:")).split()[1:]
+    assert "operator.key" in pc and "router.key" in pc
+
+
+def _router(folder: Path, tmp_path: Path) -> tuple[str, Any]:
+    import subprocess
+    import sys
+
+    from drivesim.services.launcher import wait_for_tcp
+    from tests.conftest import child_env, free_port
+
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    rig = tmp_path / f"rig-{folder.name}.toml"
+    rig.write_text(f'[rig]\nname = "lab"\n[zenoh]\nrouter = "{endpoint}"\ncerts = "{folder}"\n')
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "drivesim.services.cli", "router", "--config", str(rig)], env=child_env()
+    )
+    if not wait_for_tcp(endpoint, 15.0):
+        proc.terminate()
+        pytest.fail("the router did not start")
+    return endpoint, proc
+
+
+def _joins(folder: Path, endpoint: str, identity: str) -> bool:
+    """Can a client session with ``identity``'s certificate from ``folder`` link to the router?
+    (A refused link makes open() give up at the client's 5 s connect timeout.)"""
+    z = ZenohSection(router=endpoint, certs=str(folder))
+    try:
+        session = zenoh.open(zenoh_config(z, "client", identity=identity))
+    except zenoh.ZError:
+        return False
+    try:
+        return len(list(session.info.routers_zid())) == 1
+    finally:
+        session.close()
+
+
+@pytest.mark.timeout(120)
+def test_zenoh_tls_enforces_what_each_certificate_may_do(made: Path, tmp_path: Path) -> None:
+    """Zenoh's TLS (rustls, webpki) checks the extended key usage on both ends: a certificate
+    without serverAuth cannot be the router, one without clientAuth cannot join it."""
+    good = tmp_path / "good"
+    shutil.copytree(made, good)
+    _issue_with(good, "cueing", ("server",))  # a client certificate that may only serve
+    client_only_router = tmp_path / "client-only-router"
+    shutil.copytree(made, client_only_router)
+    _issue_with(client_only_router, "router", ("client",))  # names loopback: only its usage is wrong
+    endpoint, proc = _router(good, tmp_path)
+    try:
+        assert _joins(good, endpoint, "platform")  # clientAuth: joins
+        assert not _joins(good, endpoint, "cueing")  # serverAuth only: the router refuses it
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    endpoint, proc = _router(client_only_router, tmp_path)
+    try:
+        assert not _joins(client_only_router, endpoint, "platform")  # the client refuses that router
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -125,7 +125,7 @@ def test_two_machines_guide_step_by_step(link: Link, tmp_path: Path) -> None:
     needs = needs_by_host(made.stdout)
     assert sorted(needs) == ["box", "pc"]
     assert sorted(needs["box"]) == sorted(
-        ["ca.pem", *(f"{i}.{ext}" for i in ("emulator", "operator", "platform") for ext in ("pem", "key"))]
+        ["ca.pem", *(f"{i}.{ext}" for i in ("emulator", "platform") for ext in ("pem", "key"))]  # no operator.key
     )
     for host, folder in (("pc", pc), ("box", box)):
         (folder / "certs").mkdir(mode=0o700)
@@ -176,14 +176,14 @@ def test_two_machines_guide_step_by_step(link: Link, tmp_path: Path) -> None:
         up_box = ["nice", "-n", "-10", *DRIVESIM, "up", "--host", "box", "--config", str(box_rig)]
         procs.start(up_box, ns=link.ns, log=box / "up.log")
 
-        # Step 5, on the box: every service live, arm, active.
-        assert wait_until(lambda: set(status(cli, "box", box_rig)) >= ALL_SERVICES, 60.0, 0.2), logs()
+        # Step 5, on the PC (the operator's certificate is there only): every service live, arm, active.
+        assert wait_until(lambda: set(status(cli, "pc", pc_rig)) >= ALL_SERVICES, 60.0, 0.2), logs()
         deadline = time.monotonic() + 45.0
-        while platform_mode(cli, "box", box_rig) != "active":
+        while platform_mode(cli, "pc", pc_rig) != "active":
             assert time.monotonic() < deadline, f"the platform did not become active\n{logs()}"
-            armed = cli("box", "platform", "arm", "--config", box_rig)
+            armed = cli("pc", "platform", "arm", "--config", pc_rig)
             if armed.returncode == 0:  # refused while the stream is not steady yet: ask again
-                wait_until(lambda: platform_mode(cli, "box", box_rig) == "active", 6.0, 0.3)
+                wait_until(lambda: platform_mode(cli, "pc", pc_rig) == "active", 6.0, 0.3)
         # The physics frames reach the box (cueing's commands and the vehicle state) ...
         rates = status(cli, "pc", pc_rig)["platform"]["rates_hz"]
         assert rates.get("in:commands", 0) > 30 and rates.get("in:vehicle", 0) > 30, rates
@@ -203,7 +203,7 @@ def test_two_machines_guide_step_by_step(link: Link, tmp_path: Path) -> None:
         finally:
             link.restore()
         assert parked, logs()
-        assert wait_until(lambda: platform_mode(cli, "box", box_rig) == "parked", 20.0, 0.2), logs()
+        assert wait_until(lambda: platform_mode(cli, "pc", pc_rig) == "parked", 20.0, 0.2), logs()
     finally:
         procs.stop_all()
     print(f"\nthe two-machines guide, step by step over the veth: {time.monotonic() - started:.1f} s")
