@@ -1,11 +1,18 @@
 """`drivesim view`: run the viewer (operator view and driver view) in this process.
 
     drivesim view                         operator view on http://127.0.0.1:8080/, driver view on :8081/driver
-    drivesim view --listen 0.0.0.0        serve the pages on the local network
+    drivesim view --listen 192.168.50.1 --https   serve the pages on the rig's network, over HTTPS
     drivesim view --open                  also open the operator view in the default browser
 
+It prints the addresses to open, with the operator token (``http://127.0.0.1:8080/?token=…``):
+every control of the pages needs it, and a new one is made at each start (``--token-file``
+keeps one in a private file instead). Beyond loopback the pages are served only over HTTPS,
+with the rig's ``viewer`` certificate from ``[zenoh] certs`` (``drivesim certs``); the browser
+must trust the rig's ``ca.pem``.
+
 For a monitor in front of the seat, open the driver view full-screen, e.g.
-``chromium --kiosk http://127.0.0.1:8081/driver`` (or press F in the page).
+``chromium --kiosk http://127.0.0.1:8081/driver`` (or press F in the page); on loopback it
+needs no token (it has no controls).
 """
 
 from __future__ import annotations
@@ -29,6 +36,12 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
     p.add_argument("--driver-port", type=int, help="driver view port (default 8081)")
     p.add_argument("--instance", default="main", help="viewer instance name (default main)")
     p.add_argument("--open", action="store_true", help="open the operator view in the default browser")
+    p.add_argument(
+        "--https",
+        action="store_true",
+        help="serve HTTPS with viewer.pem/.key from the rig's [zenoh] certs (needed beyond loopback)",
+    )
+    p.add_argument("--token-file", help="private file (chmod 600) with the operator token (default: a new one)")
     p.add_argument("--mode", choices=["peer", "client"], help="how to join the rig (default from the rig file)")
     rig_options(p)
     p.set_defaults(func=cmd_view)
@@ -37,15 +50,23 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
 def cmd_view(args: argparse.Namespace) -> int:
     from drivesim.common.bus import Bus
     from drivesim.common.clock import SystemClock
+    from drivesim.common.config import ConfigError
     from drivesim.common.runtime import ServiceShell, build_core, install_stop_signals
     from drivesim.services.cli import load_config
     from drivesim.services.viewer.service import ViewerService
 
     cfg = load_config(args)
     overrides: dict[str, Any] = {}
-    for key, value in (("listen", args.listen), ("port", args.port), ("driver_port", args.driver_port)):
+    for key, value in (
+        ("listen", args.listen), ("port", args.port), ("driver_port", args.driver_port),
+        ("token_file", args.token_file),
+    ):  # fmt: skip
         if value is not None:
             overrides[key] = value
+    if args.https:
+        if not cfg.zenoh.certs:
+            raise ConfigError("--https serves the rig's viewer certificate: it needs [zenoh] certs in the rig file")
+        overrides["tls_certs"] = cfg.zenoh.certs
     core = build_core(ViewerService, cfg, args.instance, overrides)
     assert isinstance(core, ViewerService)
     with Bus.open(cfg, args.mode or cfg.zenoh.mode) as bus:
@@ -53,7 +74,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         install_stop_signals(shell.request_stop)
 
         def ready() -> None:
-            urls = core.control("urls", {}, 0)
+            urls = core.control("urls", {}, 0)  # with the operator token: anyone with it may command
             print(f"operator view: {urls['operator_url']}", flush=True)
             print(f"driver view:   {urls['driver_url']}", flush=True)
             if args.open:

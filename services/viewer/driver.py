@@ -9,6 +9,9 @@ display refresh from the newest vehicle state, and says which frame it drew.
 
 It runs its own asyncio loop in a thread. :meth:`offer` is the only thing called from a Zenoh
 callback thread: it hands the message to the loop (``call_soon_threadsafe``) and returns.
+
+Every request passes the viewer's :class:`AccessGuard` first: the view is read-only, so it is
+open on loopback and needs the operator token beyond it (where it is served over HTTPS).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import contextlib
 import http
 import json
 import logging
+import ssl
 import struct
 import threading
 import time
@@ -33,6 +37,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from drivesim.common.messages import VehicleState
+from drivesim.services.viewer.access import AccessGuard
 
 log = logging.getLogger("drivesim.viewer.driver")
 
@@ -77,8 +82,13 @@ class _Client:
 
 
 class DriverServer:
-    def __init__(self, host: str, port: int, scene: bytes, config: dict[str, Any]) -> None:
+    def __init__(
+        self, host: str, port: int, scene: bytes, config: dict[str, Any], guard: AccessGuard,
+        tls: ssl.SSLContext | None = None,
+    ) -> None:  # fmt: skip
         self.host = host
+        self._guard = guard
+        self._tls = tls
         self.requested_port = port
         self.port = 0
         self._scene = scene
@@ -126,7 +136,7 @@ class DriverServer:
         self._stopped = asyncio.Event()
         async with serve(
             self._handler, self.host, self.requested_port, process_request=self._http, compression=None,
-            max_size=1 << 16,
+            max_size=1 << 16, ssl=self._tls,
         ) as server:  # fmt: skip
             self._server = server
             self.port = int(next(iter(server.sockets)).getsockname()[1])
@@ -143,7 +153,7 @@ class DriverServer:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/driver"
+        return f"{'https' if self._tls else 'http'}://{self.host}:{self.port}/driver"
 
     @property
     def clients(self) -> int:
@@ -177,6 +187,9 @@ class DriverServer:
             c.event.set()
 
     def _http(self, connection: ServerConnection, request: Request) -> Response | None:
+        answer = self._guard.gate(connection, request, control=False)  # a view: no controls (yet)
+        if answer is not None:
+            return answer
         path = request.path.partition("?")[0].rstrip("/")
         if request.headers.get("Upgrade", "").lower() == "websocket":
             return None if path == "/driver/ws" else connection.respond(http.HTTPStatus.NOT_FOUND, "no such socket\n")

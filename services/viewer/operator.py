@@ -4,12 +4,17 @@ delivered pose side by side, live plots, the session and platform state, and the
 All viser calls happen on this module's render thread (scene) or viser's own threads (GUI
 callbacks); the service's step only posts a :class:`Snapshot` (newest wins), so a slow or
 absent browser never holds up anything on the bus.
+
+viser listens on a loopback port of its own; the page is served by the :class:`Gateway` in
+front of it, which lets in only requests with the operator token (and serves HTTPS beyond
+loopback). A click counts only from a socket that came through the gateway.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import ssl
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,6 +24,8 @@ import numpy as np
 import viser
 
 from drivesim.common.messages import ExperimentState, PlatformMode, PlatformState, VehicleState
+from drivesim.services.viewer.access import AccessGuard
+from drivesim.services.viewer.gateway import Gateway
 from drivesim.services.viewer.scene import TrackScene, quat_wxyz, rotate
 
 log = logging.getLogger("drivesim.viewer.operator")
@@ -82,9 +89,16 @@ def _md_escape(text: str) -> str:
 
 
 class OperatorView:
-    def __init__(self, host: str, port: int, scene: TrackScene, actions: ActionSink, follow: bool = True) -> None:
+    def __init__(
+        self, host: str, port: int, scene: TrackScene, actions: ActionSink, guard: AccessGuard,
+        follow: bool = True, tls: ssl.SSLContext | None = None,
+    ) -> None:  # fmt: skip
         self.host = host
         self.requested_port = port
+        self._guard = guard
+        self._tls = tls
+        self.gateway: Gateway | None = None
+        self.clicks_refused = 0
         self._scene = scene
         self._actions = actions
         self._follow_default = follow
@@ -103,7 +117,9 @@ class OperatorView:
     # ------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
-        self.server = viser.ViserServer(host=self.host, port=self.requested_port, label="drivesim", verbose=False)
+        self.server = viser.ViserServer(host="127.0.0.1", port=0, label="drivesim", verbose=False)
+        self.gateway = Gateway(self.host, self.requested_port, self.server.get_port(), self._guard, self._tls)
+        self.gateway.start()
         self._build()
         self._thread = threading.Thread(target=self._run, name="viewer-operator", daemon=True)
         self._thread.start()
@@ -112,16 +128,32 @@ class OperatorView:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
+        if self.gateway is not None:
+            self.gateway.stop()
         if self.server is not None:
             self.server.stop()
 
     @property
     def port(self) -> int:
-        return self.server.get_port() if self.server is not None else 0
+        """The page's port (the gateway's; viser's own is on loopback behind it)."""
+        return self.gateway.port if self.gateway is not None else 0
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/"
+        """The page's address, without the token (``AccessGuard.with_token`` adds it)."""
+        return f"{'https' if self._tls else 'http'}://{self.host}:{self.port}/"
+
+    def _through_gateway(self, client: viser.ClientHandle | None) -> bool:
+        """Did this client's socket come through the gateway (so it showed the token)? viser
+        keeps the socket of each client in private state: if that ever moves, no click counts
+        (closed, not open, on failure)."""
+        server, gateway = self.server, self.gateway
+        if client is None or server is None or gateway is None:
+            return False
+        live = getattr(getattr(server, "_websock_server", None), "_live_connections", None)
+        socket = live.get(client.client_id) if isinstance(live, dict) else None
+        address: Any = getattr(socket, "remote_address", None)
+        return address is not None and int(address[1]) in gateway.relay_ports
 
     @property
     def clients(self) -> int:
@@ -232,6 +264,10 @@ class OperatorView:
 
         def bind(button: Any, action: str, args: Callable[[], dict[str, Any]] = dict) -> None:
             def clicked(event: viser.GuiEvent) -> None:
+                if not self._through_gateway(event.client):
+                    self.clicks_refused += 1
+                    log.warning("refused %s from a socket that did not come through the token check", action)
+                    return
                 client = f"operator/{event.client.client_id}" if event.client is not None else "operator"
                 self._actions(action, args(), client)
 

@@ -19,8 +19,15 @@ trigger inputs, and every bit of page work happens on its own threads. The only 
 callback thread is handing each vehicle state to the driver server's loop, and only while a
 driver page is open. With no page open, no frame wakes the viewer at all.
 
+Who may command: every control of the pages needs the viewer's operator token (made at each
+start, or read from ``token_file``), and beyond loopback the pages are served over HTTPS only
+(``tls_certs``: the rig's ``viewer`` certificate); see :mod:`.access`. The bus's own ``action``
+operation is guarded by the rig's access list instead (control is for ``operator`` and
+``experiment``).
+
 Control operations: ``action`` (``name`` and its ``args``: the same path as the page's buttons),
-``skew`` (``reset``: clear the samples), ``urls``.
+``skew`` (``reset``: clear the samples), ``urls`` (the pages' addresses with the token; status
+shows them without it).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from drivesim.common.bus import Bus, Subscriber
-from drivesim.common.config import ConfigError, Params, param
+from drivesim.common.config import ConfigError, Params, is_loopback_host, param
 from drivesim.common.messages import (
     ExperimentState,
     Message,
@@ -46,6 +53,7 @@ from drivesim.common.messages import (
 )
 from drivesim.common.runtime import Call, CallResult, ControlError, Core, Inbox, Input, Output
 from drivesim.services.physics.service import track_for
+from drivesim.services.viewer.access import AccessGuard, load_token, server_tls
 from drivesim.services.viewer.driver import DriverServer, scene_blob
 from drivesim.services.viewer.operator import GRAVITY, OperatorView, Snapshot
 from drivesim.services.viewer.scene import build_track_scene, flatten
@@ -58,7 +66,7 @@ CPU_WINDOW_NS = 2_000_000_000
 
 @dataclass
 class ViewerParams(Params):
-    listen: str = param("127.0.0.1", "address both pages listen on (0.0.0.0: the local network)", live=False)
+    listen: str = param("127.0.0.1", "address both pages listen on (beyond loopback: needs tls_certs)", live=False)
     port: int = param(8080, "operator view port (0: any free port; see status)", min=0, max=65535, live=False)
     driver_port: int = param(8081, "driver view port (0: any free port; see status)", min=0, max=65535, live=False)
     scene_rate_hz: float = param(30.0, "operator view scene updates per second", unit="Hz", min=1.0, max=120.0)
@@ -70,10 +78,21 @@ class ViewerParams(Params):
     fov_deg: float = param(55.0, "driver view vertical field of view", unit="deg", min=20.0, max=120.0, live=False)
     platform: str = param("main", "platform instance the controls command", live=False)
     experiment: str = param("main", "experiment instance the controls command", live=False)
+    token_file: str = param("", "private file (chmod 600) holding the operator token; empty: a new one per start",
+                            live=False)  # fmt: skip
+    tls_certs: str = param("", "folder with viewer.pem/.key (drivesim certs): serve HTTPS; needed beyond loopback",
+                           live=False)  # fmt: skip
 
     def check(self) -> None:
         if len(self.eye) != 3:
             raise ConfigError("eye needs three numbers (x, y, z)", "eye")
+        if not is_loopback_host(self.listen) and not self.tls_certs:
+            raise ConfigError(
+                f"{self.listen!r} is beyond loopback: the pages (and their operator token) would cross the network "
+                "in the clear; serve them over HTTPS with the rig's viewer certificate (drivesim view --https, or "
+                "tls_certs = the folder made by drivesim certs), or listen on 127.0.0.1",
+                "listen",
+            )
 
 
 # action name -> (service param attribute or fixed service, op)
@@ -131,6 +150,7 @@ class ViewerService(Core):
         self._frames: tuple[Subscriber[VehicleState], Subscriber[PlatformState]] | None = None
         self._to_driver: Subscriber[VehicleState] | None = None
         self._vehicle: VehicleState | None = None
+        self.guard: AccessGuard | None = None
 
     @property
     def p(self) -> ViewerParams:
@@ -191,10 +211,13 @@ class ViewerService(Core):
             "far": 4 * self.scene.extent,
             "fog_m": 2 * self.scene.extent,
         }
-        self.driver = DriverServer(p.listen, p.driver_port, scene_blob(positions, colours, faces, meta), config)
+        tls = server_tls(p.tls_certs) if p.tls_certs else None
+        self.guard = AccessGuard(load_token(p.token_file), https=tls is not None, open_reads=is_loopback_host(p.listen))
+        blob = scene_blob(positions, colours, faces, meta)
+        self.driver = DriverServer(p.listen, p.driver_port, blob, config, self.guard, tls)
         try:
             self.driver.start()
-            self.operator = OperatorView(p.listen, p.port, self.scene, self.request_action, follow=p.follow)
+            self.operator = OperatorView(p.listen, p.port, self.scene, self.request_action, self.guard, p.follow, tls)
             self.operator.start()
         except (OSError, RuntimeError) as exc:
             self.stop(0)
@@ -363,7 +386,8 @@ class ViewerService(Core):
                 self.skew.reset()
             return {"summary": summary, "samples": samples if args.get("samples") else []}
         if op == "urls":
-            return self._urls()
+            guard = self.guard
+            return {k: guard.with_token(v) if guard and v else v for k, v in self._urls().items()}
         raise ControlError(f"unknown operation {op!r}; viewer knows action, skew, urls")
 
     def _urls(self) -> dict[str, Any]:
@@ -380,6 +404,8 @@ class ViewerService(Core):
             "operator_updates": op.updates if op else 0,
             "operator_snapshots_replaced": op.replaced if op else 0,
             "operator_errors": op.errors if op else 0,
+            "auth_refused": self.guard.refused if self.guard else 0,  # requests without the right token
+            "clicks_refused": op.clicks_refused if op else 0,  # clicks from a socket that bypassed the check
             "driver_clients": dr.clients if dr else 0,
             "frame_subscriptions": self._frames is not None,  # only while a page is open
             "driver_offered": dr.offered if dr else 0,

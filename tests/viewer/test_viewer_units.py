@@ -5,16 +5,27 @@ from __future__ import annotations
 
 import json
 import math
+import ssl
+import urllib.error
+import urllib.parse
 import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import viser
+from websockets.typing import Subprotocol
 
+from drivesim.common.config import ConfigError
 from drivesim.common.messages import GearSelector, VehicleState
 from drivesim.common.runtime import wait_until
 from drivesim.services.physics.track import study_track
+from drivesim.services.viewer.access import AccessGuard, make_token
 from drivesim.services.viewer.driver import DriverServer, scene_blob
 from drivesim.services.viewer.scene import COLOURS, Part, TrackScene, build_track_scene, flatten, quat_wxyz, rotate
+from drivesim.services.viewer.service import ViewerParams, ViewerService
 from drivesim.services.viewer.skew import SkewMeter
 
 
@@ -125,7 +136,7 @@ def test_driver_server_serves_the_page_and_scene_pushes_states_and_takes_reports
 
     positions, colours, faces = flatten(scene)
     blob = scene_blob(positions, colours, faces, {"ground_z": scene.ground_z})
-    server = DriverServer("127.0.0.1", 0, blob, {"fov_deg": 50.0})
+    server = DriverServer("127.0.0.1", 0, blob, {"fov_deg": 50.0}, AccessGuard(make_token(), False, open_reads=True))
     server.start()
     try:
         page = urllib.request.urlopen(server.url, timeout=5).read().decode()
@@ -151,3 +162,189 @@ def test_driver_server_serves_the_page_and_scene_pushes_states_and_takes_reports
         assert wait_until(lambda: server.clients == 0, 5.0)
     finally:
         server.stop()
+
+
+# ---------------------------------------------------------------- who may command: the operator token
+
+
+@pytest.fixture
+def viewer() -> Iterator[ViewerService]:
+    """The viewer's servers, really listening on loopback (the service's own start-up, no bus)."""
+    core = ViewerService(ViewerParams(port=0, driver_port=0), "t")
+    core._start_servers()
+    try:
+        yield core
+    finally:
+        core.stop(0)
+
+
+def _get(url: str, cookie: str = "", context: ssl.SSLContext | None = None) -> tuple[int, dict[str, str], bytes]:
+    """GET without following redirects: (status, headers, body)."""
+
+    class NoRedirect(urllib.request.HTTPRedirectHandler):
+        def redirect_request(self, *args: Any, **kwargs: Any) -> None:
+            return None
+
+    handlers: list[Any] = [NoRedirect()]
+    if context is not None:
+        handlers.append(urllib.request.HTTPSHandler(context=context))
+    opener = urllib.request.build_opener(*handlers)
+    req = urllib.request.Request(url, headers={"Cookie": cookie} if cookie else {})
+    try:
+        with opener.open(req, timeout=10) as got:
+            return got.status, dict(got.headers), got.read()
+    except urllib.error.HTTPError as err:
+        return err.code, dict(err.headers), err.read()
+
+
+def _token(core: ViewerService) -> str:
+    url = core.control("urls", {}, 0)["operator_url"]
+    return urllib.parse.parse_qs(urllib.parse.urlsplit(url).query)["token"][0]
+
+
+def _socket(url: str, cookie: str = "", **kw: Any) -> Any:
+    from websockets.sync.client import connect
+
+    headers = {"Cookie": cookie} if cookie else None
+    return connect(url, additional_headers=headers, subprotocols=[Subprotocol(f"viser-v{viser.__version__}")],
+                   open_timeout=10, max_size=None, **kw)  # fmt: skip
+
+
+def _send(ws: Any, message: Any) -> None:
+    import msgspec
+
+    ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+
+
+def _hello(ws: Any) -> None:
+    """What viser's page sends first: its camera (viser counts a client from then on)."""
+    from viser._messages import ViewerCameraMessage
+
+    _send(ws, ViewerCameraMessage((1, 0, 0, 0), (0, 0, 10), 1.0, 0.1, 1000.0, 720, 1280, (0, 0, 0), (0, 0, 1)))
+
+
+def _click(ws: Any, button: Any) -> None:
+    from viser._messages import GuiUpdateMessage
+
+    _send(ws, GuiUpdateMessage(button._impl.uuid, {"value": True}))
+
+
+def _queued(core: ViewerService) -> list[str]:
+    core._send_requests()
+    return [c.op for c in core.take_calls()]  # what the shell would send on the bus
+
+
+def test_the_operator_page_and_its_controls_need_the_token(viewer: ViewerService) -> None:
+    from websockets.exceptions import InvalidStatus
+
+    op = viewer.operator
+    assert op is not None
+    page = f"http://127.0.0.1:{op.port}/"
+    sock = f"ws://127.0.0.1:{op.port}/"
+    token = _token(viewer)
+    assert len(token) >= 22 and token not in str(viewer.status_detail())  # status never shows it
+    # No token, a wrong one: refused with a sentence, counted, and nothing reaches viser.
+    status, _, body = _get(page)
+    assert status == 401 and b"operator token" in body and b"?token=" in body
+    status, _, body = _get(page + "?token=" + token[:-1] + "x")
+    assert status == 403 and b"wrong operator token" in body
+    for cookie, code in (("", 401), (f"{viewer.guard.cookie}={token}x", 403), (f"other={token}", 401)):
+        with pytest.raises(InvalidStatus) as refused:
+            _socket(sock, cookie)
+        assert refused.value.response.status_code == code
+    assert viewer.status_detail()["auth_refused"] == 5
+    assert op.clients == 0 and _queued(viewer) == []
+    # The printed address: the token moves into a cookie, the page then loads with it.
+    status, headers, _ = _get(viewer.control("urls", {}, 0)["operator_url"])
+    assert status == 303 and headers["Location"] == "/"
+    cookie = headers["Set-Cookie"].split(";")[0]
+    assert cookie == f"{viewer.guard.cookie}={token}"
+    assert "HttpOnly" in headers["Set-Cookie"] and "SameSite=Strict" in headers["Set-Cookie"]
+    status, _, body = _get(page, cookie)
+    assert status == 200 and b"<html" in body.lower()
+    # With the token the page's socket reaches viser and a click becomes a control on the bus.
+    with _socket(sock, cookie) as ws:
+        _hello(ws)
+        assert wait_until(lambda: op.clients == 1, 10.0)
+        _click(ws, op._btn_arm)
+        _click(ws, op._btn_estop)
+        calls: list[str] = []
+
+        def both_sent() -> bool:
+            calls.extend(_queued(viewer))
+            return calls == ["arm", "estop"]
+
+        assert wait_until(both_sent, 10.0), calls
+    assert viewer.status_detail()["auth_refused"] == 5  # the right token was never counted
+
+
+def test_a_socket_that_bypasses_the_token_check_cannot_command(viewer: ViewerService) -> None:
+    op = viewer.operator
+    assert op is not None and op.server is not None
+    inner = op.server.get_port()  # viser's own loopback port, behind the gateway
+    assert inner != op.port
+    with _socket(f"ws://127.0.0.1:{inner}/") as ws:
+        _hello(ws)
+        assert wait_until(lambda: op.clients == 1, 10.0)
+        for button in (op._btn_arm, op._btn_reset, op._btn_estop):
+            _click(ws, button)
+        assert wait_until(lambda: op.clicks_refused == 3, 10.0)
+    assert _queued(viewer) == [] and viewer.status_detail()["clicks_refused"] == 3
+
+
+def test_the_driver_view_is_open_on_loopback_and_takes_the_token_beyond(viewer: ViewerService) -> None:
+    dr = viewer.driver
+    assert dr is not None
+    status, _, body = _get(dr.url)
+    assert status == 200 and b"webgl2" in body  # read-only, on loopback: open
+    status, headers, _ = _get(viewer.control("urls", {}, 0)["driver_url"])
+    assert status == 303 and headers["Location"] == "/driver"
+    beyond = AccessGuard(make_token(), https=True, open_reads=False)  # what a non-loopback viewer has
+    server = DriverServer("127.0.0.1", 0, b"scene", {}, beyond)
+    server.start()
+    try:
+        status, _, body = _get(server.url)
+        assert status == 401 and b"operator token" in body
+        assert _get(server.url + "/scene.bin")[0] == 401 and beyond.refused == 2
+        status, _, body = _get(beyond.with_token(server.url + "/scene.bin"))
+        assert status == 303
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize("listen", ["0.0.0.0", "192.168.50.1", "::", "127.evil.example"])
+def test_listening_beyond_loopback_without_https_is_refused(listen: str) -> None:
+    with pytest.raises(ConfigError, match=r"beyond loopback.*HTTPS") as err:
+        ViewerParams.from_mapping({"listen": listen}, where="services.viewer")
+    assert err.value.key == "listen"
+    for fine in ("127.0.0.1", "localhost", "::1"):
+        assert ViewerParams.from_mapping({"listen": fine}).listen == fine
+    assert ViewerParams.from_mapping({"listen": listen, "tls_certs": "/etc/drivesim/certs"}).listen == listen
+
+
+def test_https_with_the_rig_viewer_certificate_and_a_token_file(tmp_path: Path) -> None:
+    from drivesim.services import certs
+
+    folder = tmp_path / "certs"
+    certs.init(folder, ["viewer"], certs.rig_addresses(None))
+    token_file = tmp_path / "token"
+    token_file.write_text(make_token() + "\n")
+    token_file.chmod(0o644)
+    with pytest.raises(ConfigError, match="chmod 600"):
+        ViewerService(ViewerParams(port=0, driver_port=0, token_file=str(token_file)), "t")._start_servers()
+    token_file.chmod(0o600)
+    core = ViewerService(ViewerParams(port=0, driver_port=0, token_file=str(token_file), tls_certs=str(folder)), "t")
+    core._start_servers()
+    try:
+        urls = core.control("urls", {}, 0)
+        assert urls["operator_url"].startswith("https://") and urls["operator_url"].endswith(
+            "?token=" + token_file.read_text().strip()
+        )
+        trust = ssl.create_default_context(cafile=str(folder / "ca.pem"))
+        status, headers, _ = _get(urls["operator_url"], context=trust)
+        assert status == 303 and "; Secure" in headers["Set-Cookie"]
+        assert _get(urls["driver_url"].split("?")[0], context=trust)[0] == 200
+        with pytest.raises((urllib.error.URLError, ConnectionError)):  # no plain HTTP on that port
+            urllib.request.urlopen(urls["operator_url"].replace("https://", "http://"), timeout=5).read()
+    finally:
+        core.stop(0)
