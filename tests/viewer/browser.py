@@ -7,6 +7,7 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
 FLAGS = (
@@ -50,3 +51,21 @@ def chromium(width: int = 1280, height: int = 800) -> Iterator[object]:
     finally:
         driver.quit()
         shutil.rmtree(profile, ignore_errors=True)
+
+
+def viewer_urls(bus: Any, instance: str = "main") -> dict[str, str]:
+    """The viewer's page addresses with its operator token (its ``urls`` control operation;
+    status shows them without the token, and the pages refuse controls without it)."""
+    from drivesim.common.messages import ControlRequest
+
+    res = bus.query("control", ControlRequest(op="urls", args={}, origin="test"), service="viewer", instance=instance)
+    assert res.replies, "the viewer did not answer urls"
+    return dict(res.replies[0][1].result)
+
+
+def same_page(current: str, url: str) -> bool:
+    """Is the browser at ``url``'s page? (Opened with ?token=…, the page drops it from the address.)"""
+    from urllib.parse import urlsplit
+
+    a, b = urlsplit(current), urlsplit(url)
+    return (a.scheme, a.netloc, a.path) == (b.scheme, b.netloc, b.path)

@@ -22,7 +22,7 @@ from drivesim.common.runtime import wait_until
 from drivesim.services.launcher import wait_for_tcp
 from tests.conftest import Rig, free_port
 from tests.support.arming import arm_until_active
-from tests.viewer.browser import available, chromium
+from tests.viewer.browser import available, chromium, same_page, viewer_urls
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(available()), reason=available() or "ok")]
 
@@ -63,8 +63,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             state = bus.subscriber("vehicle_state", "latest")
             assert wait_until(lambda: (s := state.latest()) is not None and s.msg.speed > 3.0, 60.0), "no driving"
             assert wait_until(lambda: _status(bus, "viewer") is not None, 30.0), "the viewer did not come up"
-            detail = _status(bus, "viewer").detail
-            yield Stack(rig, bus, detail["operator_url"], detail["driver_url"], shots)
+            urls = viewer_urls(bus)  # with the operator token
+            yield Stack(rig, bus, urls["operator_url"], urls["driver_url"], shots)
     finally:
         rig.stop_all()
 
@@ -76,7 +76,7 @@ def browser(stack: Stack) -> Iterator[Any]:
 
 
 def _open_operator(browser: Any, stack: Stack) -> None:
-    if not browser.current_url.startswith(stack.operator_url):
+    if not same_page(browser.current_url, stack.operator_url):
         browser.get(stack.operator_url)
     assert wait_until(lambda: "mode:" in _text(browser) and "lap time" in _text(browser), 45.0), _text(browser)[:500]
     # Headless Chromium renders WebGL in software; viser says so in a notification. Close it.
