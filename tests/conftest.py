@@ -24,6 +24,16 @@ REPO = Path(__file__).resolve().parent.parent
 SUPPORT = REPO / "tests" / "support"
 
 
+@pytest.fixture(autouse=True)
+def _own_runtime_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each test's processes get a runtime folder of their own ($XDG_RUNTIME_DIR, inherited by
+    every child): a platform one test kills -9 leaves its port claim there, not in the machine's
+    /run/drivesim, where it would (rightly) keep the next test's platform from opening the port."""
+    run = tmp_path_factory.mktemp("run")
+    run.chmod(0o700)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(run))
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -239,8 +239,9 @@ def _open_pages(bus: Bus, pages: contextlib.ExitStack) -> None:
 
     if not wait_for(lambda: urls() is not None, 60):
         raise RuntimeError("the viewer did not start")
-    detail = urls()
-    assert detail is not None
+    from tests.viewer.browser import viewer_urls
+
+    detail = viewer_urls(bus)  # with the operator token (status shows the addresses without it)
     browser: Any = pages.enter_context(chromium(1280, 720))
     browser.get(detail["driver_url"])
     if not wait_for(lambda: browser.execute_script("return window.drivesim.lastDrawn") >= 0, 60):

@@ -74,7 +74,9 @@ def main() -> int:
             with Bus.open(cfg, "client") as bus:
                 if not wait_until(lambda: _status(bus, "viewer") is not None, 60.0):
                     raise RuntimeError("the viewer did not start")
-                urls = _status(bus, "viewer").detail
+                from tests.viewer.browser import viewer_urls
+
+                urls = viewer_urls(bus)  # with the operator token
                 arm_until_active(bus, 90.0, reset_latched=True)
                 idle_cpu = _cpu(bus, args.seconds / 2)
                 with chromium(1280, 720) as browser:
