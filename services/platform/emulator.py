@@ -74,7 +74,6 @@ MONITOR_PERIOD_S = 0.020  # 80 × 250 µs
 PID_RATE_HZ = 4000.0
 POWER_UP_TARGET = 512
 TVDR_PARK_AFTER_S = 2.0  # tvdr.de: park after 2 s without positioning commands
-TVDR_SOFT_DONE_COUNTS = 8.0  # the soft approach ends once every motor is this close
 SETTLE_COUNTS = 0.5  # the ADC reads whole counts: closer than this the error is zero
 SUBSTEP_S = 0.001  # dynamics integration step
 FIRMWARES = ("stock", "tvdr")
@@ -112,8 +111,8 @@ class Drive:
     lag_s: float  # 0: no proportional region (pure rate limit)
 
 
-def servo_step(position: float, velocity: float, goal: float, dt: float, drive: Drive) -> tuple[float, float]:
-    """Advance one motor by ``dt`` towards ``goal``; returns (position, velocity). Pure.
+def servo_step(position: float, velocity: float, goal: float, dt: float, drive: Drive) -> tuple[float, float, float]:
+    """Advance one motor by ``dt`` towards ``goal``; returns (position, velocity, peak |velocity|). Pure.
 
     Velocity demand = error / lag, clamped to the top speed and to sqrt(2·a·|error|) (what the
     acceleration limit can still stop in), so a step settles without overshoot. The position
@@ -122,11 +121,12 @@ def servo_step(position: float, velocity: float, goal: float, dt: float, drive: 
     steps = max(1, min(5000, math.ceil(dt / SUBSTEP_S)))
     h = dt / steps
     a = drive.accel_counts_s2
+    peak = abs(velocity)
     for _ in range(steps):
         error = goal - position
         distance = abs(error)
         if distance < SETTLE_COUNTS and abs(velocity) * h < SETTLE_COUNTS:
-            return goal, 0.0
+            return goal, 0.0, peak
         demand = drive.top_counts_s
         if drive.lag_s > 0:
             demand = min(demand, distance / drive.lag_s)
@@ -134,11 +134,12 @@ def servo_step(position: float, velocity: float, goal: float, dt: float, drive: 
             demand = min(demand, math.sqrt(2.0 * a * distance))
         demand = math.copysign(demand, error)
         velocity = velocity + max(-a * h, min(a * h, demand - velocity)) if a > 0 else demand
+        peak = max(peak, abs(velocity))
         move = velocity * h
         if (move > 0) == (error > 0) and abs(move) >= distance:
-            return goal, 0.0  # would pass the goal: it arrives and stops
+            return goal, 0.0, peak  # would pass the goal: it arrives and stops
         position += move
-    return position, velocity
+    return position, velocity, peak
 
 
 class _Motor:
@@ -351,6 +352,7 @@ class Smc3Emulator:
     def set_position(self, motor: int, counts: float) -> None:
         """Move motor 1..3 by hand (someone pushes the seat); it then drives back to its target."""
         with self._lock:
+            self._advance(self._clock())  # the motion up to now happened before the push
             m = self._motors[_index(motor)]
             m.position, m.velocity = float(counts), 0.0
 
@@ -649,8 +651,8 @@ class Smc3Emulator:
             if goal is None or m.disabled or m.stuck or not self._motor_power:
                 m.velocity = 0.0
             else:
-                m.position, m.velocity = servo_step(m.position, m.velocity, goal, dt, drive)
-                m.peak_speed = max(m.peak_speed, abs(m.velocity))
+                m.position, m.velocity, peak = servo_step(m.position, m.velocity, goal, dt, drive)
+                m.peak_speed = max(m.peak_speed, peak)
             if not cutoff_low <= m.position <= 1023 - m.tuning.cutoff_min:
                 m.disabled = True  # latched until [ena] / [enN] or reset
                 m.velocity = 0.0
@@ -658,7 +660,7 @@ class Smc3Emulator:
             self._tvdr_soft
             and self._motor_power
             and all(
-                g is None or m.disabled or abs(g - m.position) <= TVDR_SOFT_DONE_COUNTS
+                g is None or m.disabled or abs(g - m.position) < SETTLE_COUNTS
                 for m, g in zip(self._motors, goals, strict=True)
             )
         ):

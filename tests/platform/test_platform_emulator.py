@@ -1,4 +1,7 @@
-"""The emulator over a real pty, through pyserial: what the host sends is what the "hardware" gets."""
+"""The emulator over a real pty, through pyserial: what the host sends is what the "hardware" gets.
+
+The emulator here has its real-board defaults (DTR reset on open, lagged servo), with a short
+bootloader pause; the host waits it out before talking, as a real host must."""
 
 import time
 
@@ -23,9 +26,10 @@ def read_until(link, parser, predicate, timeout_s=2.0):
 
 @pytest.fixture
 def rig(tmp_path):
-    emu = Smc3Emulator(tmp_path / "smc3").start()
+    emu = Smc3Emulator(tmp_path / "smc3", bootloader_s=0.2).start()
     link = SerialLink(str(emu.link_path), reconnect_interval_s=0.05)
     assert link.open(), link.fault
+    assert emu.wait_for(lambda e: e.host_open and not e.in_bootloader, 3.0)
     yield emu, link
     link.close()
     emu.stop()
@@ -82,6 +86,8 @@ def test_unplug_faults_the_link_and_replug_reopens_the_same_path(rig):
     while not link.reconnect() and time.monotonic() < deadline:
         time.sleep(0.01)
     assert link.is_open
+    # The open after replug raised DTR from low: the board reset, and answers after its bootloader.
+    assert emu.wait_for(lambda e: e.resets == 2 and not e.in_bootloader, 3.0)
     link.write(smc3.VERSION_QUERY)
     assert smc3.VersionReply(70) in read_until(link, smc3.ReplyParser(), lambda g: bool(g))
 
