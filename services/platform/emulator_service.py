@@ -2,8 +2,15 @@
 
 The embedded default runs it in its own process so the platform service reaches it through
 pyserial exactly as it would reach the real control box, and so the seat's emulated position
-survives a platform restart. Its control queryable injects faults: ``unplug``, ``replug``,
-``stuck`` {motor, on}, ``miswired`` {motor, on}, ``garbage`` {hex}; ``state`` reports the motors.
+survives a platform restart. It behaves like the real board by default (DTR reset on open,
+bootloader pause, lagged servo; see ``emulator.py`` and docs/platform.md). It runs at a
+real-time priority above the platform's, as hardware would: the board never waits for the host.
+
+Its control queryable injects faults: ``unplug``, ``replug``, ``stuck`` {motor 1..3, on},
+``miswired`` {motor 1..3, on}, ``garbage`` {hex}, ``power`` {on} (motor power: the e-stop or a
+tripped supply), ``reset`` (a power cycle of the board), ``corrupt`` {probability,
+drop_probability} (per reply frame), ``latency`` {ms} (reply latency); ``state`` reports the
+motors and the counters.
 
 ``frames`` {since_index, max} reads back what the "hardware" executed, for tests: the target
 updates the firmware received, one entry per host write of all three channels, as
@@ -20,10 +27,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from drivesim.common.config import Params, param
+from drivesim.common.config import ConfigError, Params, param
 from drivesim.common.messages import Message
 from drivesim.common.runtime import ControlError, Core, Inbox
-from drivesim.services.platform.emulator import ReceivedFrame, Smc3Emulator
+from drivesim.services.platform.emulator import (
+    ACCEL_COUNTS_S2,
+    BOOTLOADER_S,
+    FIRMWARES,
+    LAG_S,
+    TOP_SPEED_COUNTS_S,
+    ReceivedFrame,
+    Smc3Emulator,
+)
 from drivesim.services.platform.service import DEFAULT_PORT
 
 FRAMES_CHUNK = 2000  # writes per `frames` reply (about 60 kB of JSON)
@@ -33,21 +48,107 @@ FRAMES_CHUNK = 2000  # writes per `frames` reply (about 60 kB of JSON)
 class EmulatorParams(Params):
     link: str = param(DEFAULT_PORT, "path of the symlink to the pty (what the platform opens)", live=False)
     initial_counts: list[float] = param([512.0, 512.0, 512.0], "motor positions at power-up, counts", live=False)
-    speed_counts_s: float = param(1200.0, "motor speed, counts/s (80°/s at 15 counts/°)", min=1.0, max=10000.0,
-                                  live=False)  # fmt: skip
+    speed_counts_s: float = param(
+        TOP_SPEED_COUNTS_S,
+        "motor top speed, counts/s (80°/s at 15 counts/°)",
+        unit="counts/s",
+        min=1.0,
+        max=10000.0,
+        live=False,
+    )
+    accel_counts_s2: float = param(
+        ACCEL_COUNTS_S2,
+        "motor acceleration limit (a model); 0 = unlimited",
+        unit="counts/s²",
+        min=0.0,
+        max=1e6,
+        live=False,
+    )
+    lag_s: float = param(
+        LAG_S,
+        "servo lag (a model): velocity demand = error / lag; 0 = pure rate limit",
+        unit="s",
+        min=0.0,
+        max=2.0,
+        live=False,
+    )
+    firmware: str = param(
+        "stock",
+        "stock = SMC3 v0.7.0; tvdr = the tvdr.de fork (stays put until the first "
+        "target, moves softly, parks after 2 s without targets)",
+        choices=FIRMWARES,
+        live=False,
+    )
+    reset_on_open: bool = param(
+        True,
+        "an open of the port resets the board (stock UNO DTR reset); false = the reset-line capacitor/resistor fix",
+        live=False,
+    )
+    bootloader_s: float = param(
+        BOOTLOADER_S,
+        "bootloader pause after a DTR reset: nothing executed or answered (real figure unverified)",
+        unit="s",
+        min=0.0,
+        max=10.0,
+        live=False,
+    )
+    park_counts: list[float] = param([512.0, 512.0, 512.0], "tvdr: where the motors park, counts", live=False)
+    soft_speed_fraction: float = param(
+        0.1, "tvdr: soft moves at this fraction of the top speed", min=0.01, max=1.0, live=False
+    )
+    corrupt_probability: float = param(
+        0.0,
+        "chance per reply frame that one data byte is replaced by a random value (no checksum)",
+        min=0.0,
+        max=1.0,
+        live=False,
+    )
+    drop_probability: float = param(
+        0.0, "chance per reply frame that one of its bytes is lost", min=0.0, max=1.0, live=False
+    )
+    reply_latency_ms: float = param(
+        0.0,
+        "replies leave this much later (USB-serial latency, e.g. 0-16 ms)",
+        unit="ms",
+        min=0.0,
+        max=1000.0,
+        live=False,
+    )
+    seed: int = param(0, "seed of the corruption's random numbers (reproducible runs)", min=0, live=False)
+
+    def check(self) -> None:
+        for name in ("initial_counts", "park_counts"):
+            values = getattr(self, name)
+            if len(values) != 3 or not all(0.0 <= v <= 1023.0 for v in values):
+                raise ConfigError(f"{name} needs three values in 0..1023, got {values!r}", name)
 
 
 class EmulatorService(Core):
     service = "emulator"
     params_type = EmulatorParams
+    # Above the platform's 12: the board's loop never waits for the host's (the firmware thread,
+    # started in start(), is moved too: use_realtime_priority moves every running thread).
+    realtime_priority = 20
 
     def __init__(self, params: Params, instance: str = "main") -> None:
         super().__init__(params, instance)
         assert isinstance(params, EmulatorParams)
-        if len(params.initial_counts) != 3:
-            raise ValueError("initial_counts needs three values")
+        params.check()
         self.emulator = Smc3Emulator(
-            params.link, initial_counts=params.initial_counts, speed_counts_s=params.speed_counts_s
+            params.link,
+            initial_counts=params.initial_counts,
+            speed_counts_s=params.speed_counts_s,
+            accel_counts_s2=params.accel_counts_s2,
+            lag_s=params.lag_s,
+            firmware=params.firmware,
+            reset_on_open=params.reset_on_open,
+            bootloader_s=params.bootloader_s,
+            park_counts=params.park_counts,
+            soft_speed_fraction=params.soft_speed_fraction,
+            corrupt_probability=params.corrupt_probability,
+            drop_probability=params.drop_probability,
+            reply_latency_s=params.reply_latency_ms / 1000.0,
+            seed=params.seed,
         )
         self._scanned = 0  # how many of the emulator's received frames are grouped into writes
         self._writes: list[list[float]] = []  # [time_s, A, B, C] per complete target triple
@@ -75,9 +176,9 @@ class EmulatorService(Core):
         elif op == "replug":
             emu.replug()
         elif op in ("stuck", "miswired"):
-            motor = int(args.get("motor", 0))
-            if motor not in (0, 1, 2):
-                raise ControlError("motor must be 0, 1 or 2")
+            motor = args.get("motor")
+            if motor not in (1, 2, 3):
+                raise ControlError("motor must be 1, 2 or 3")
             on = bool(args.get("on", True))
             (emu.set_stuck if op == "stuck" else emu.set_miswired)(motor, on)
         elif op == "garbage":
@@ -85,11 +186,29 @@ class EmulatorService(Core):
                 emu.inject_garbage(bytes.fromhex(str(args.get("hex", "ff00ff"))))
             except ValueError as exc:
                 raise ControlError(f"garbage needs hex bytes: {exc}") from None
+        elif op == "power":
+            power = args.get("on")
+            if not isinstance(power, bool):
+                raise ControlError("power needs on: true or false")
+            emu.set_motor_power(power)
+        elif op == "reset":
+            emu.reset()
+        elif op == "corrupt":
+            try:
+                emu.set_corruption(float(args.get("probability", 0.0)), float(args.get("drop_probability", 0.0)))
+            except (TypeError, ValueError) as exc:
+                raise ControlError(f"corrupt needs probability and drop_probability in [0, 1]: {exc}") from None
+        elif op == "latency":
+            try:
+                emu.set_reply_latency(float(args.get("ms", 0.0)) / 1000.0)
+            except (TypeError, ValueError) as exc:
+                raise ControlError(f"latency needs ms in 0..1000: {exc}") from None
         elif op == "frames":
             return self._frames(args)
         elif op != "state":
             raise ControlError(
-                f"unknown operation {op!r}; emulator knows unplug, replug, stuck, miswired, garbage, state, frames"
+                f"unknown operation {op!r}; emulator knows unplug, replug, stuck, miswired, garbage, power, "
+                "reset, corrupt, latency, state, frames"
             )
         return self.status_detail()
 
@@ -134,5 +253,19 @@ class EmulatorService(Core):
             "targets": list(emu.targets),
             "frames": len(emu.received),
             "target_frames": len(emu.target_frames()),
-            "plugged": emu.slave_name is not None,
+            "plugged": emu.plugged,
+            "firmware": emu.firmware,
+            "host_open": emu.host_open,
+            "dtr": emu.dtr,
+            "in_bootloader": emu.in_bootloader,
+            "motor_power": emu.motor_power,
+            "disabled": list(emu.disabled),
+            "comms_timed_out": emu.comms_timed_out,
+            "resets": emu.resets,
+            "opens_seen": emu.opens_seen,
+            "replies_corrupted": emu.replies_corrupted,
+            "replies_truncated": emu.replies_truncated,
+            "corrupt_probability": emu.corrupt_probability,
+            "drop_probability": emu.drop_probability,
+            "reply_latency_ms": emu.reply_latency_s * 1000.0,
         }

@@ -83,7 +83,7 @@ def test_a_step_through_the_pty_settles_later_than_a_rate_limit_and_never_oversh
     with Smc3Emulator(tmp_path / "smc3", reset_on_open=False) as emu:
         host = open_booted(emu)
         host.write(smc3.encode_target("A", 812))
-        seen = []
+        seen: list[tuple[float, float]] = []
         deadline = time.monotonic() + 3.0
         while time.monotonic() < deadline and (not seen or seen[-1][1] != 812):
             seen.append((time.monotonic(), emu.positions[0]))
