@@ -63,7 +63,14 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
     rig_options(q)
     q.set_defaults(func=_tune)
 
-    q = ops.add_parser("emulate", help="run an SMC3 emulator on a pseudo-terminal (for tests and demos)")
+    q = ops.add_parser(
+        "emulate",
+        help="run an SMC3 emulator on a pseudo-terminal (for tests and demos); it resets on open like a stock UNO",
+        description="Options after '--': --link PATH (required), --firmware stock|tvdr, --no-reset-on-open, "
+        "--bootloader-s S, --lag-s S, --accel N, --speed N, --park-counts A B C, --soft-speed-fraction F, "
+        "--corrupt-probability P, --drop-probability P, --reply-latency-ms MS, --seed N, --duration S. "
+        "'drivesim platform emulate -- --help' explains each.",
+    )
     q.add_argument("rest", nargs=argparse.REMAINDER, help="options for the emulator; see 'emulate -- --help'")
     q.set_defaults(func=_emulate)
 
