@@ -79,7 +79,7 @@ SUBSTEP_S = 0.001  # dynamics integration step
 FIRMWARES = ("stock", "tvdr")
 
 TOP_SPEED_COUNTS_S = 1200.0
-ACCEL_COUNTS_S2 = 12000.0
+ACCEL_COUNTS_S2 = 30000.0  # top speed in 40 ms; above top/lag, so the lag shapes the approach
 LAG_S = 0.05
 BOOTLOADER_S = 1.0
 
@@ -872,7 +872,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
         "--accel",
         type=_non_negative,
         default=ACCEL_COUNTS_S2,
-        help="motor acceleration limit, counts/s² (0 = unlimited; default 12000)",
+        help="motor acceleration limit, counts/s² (0 = unlimited; default 30000)",
     )
     p.add_argument(
         "--lag-s",

@@ -58,7 +58,7 @@ def test_a_step_never_overshoots_never_exceeds_the_limits_and_arrives(start, goa
 
 
 def test_with_lag_a_step_takes_longer_than_a_pure_rate_limit_and_settles_gradually() -> None:
-    lagged = Drive(1200.0, 12000.0, 0.05)
+    lagged = Drive(1200.0, 30000.0, 0.05)
     ideal = Drive(1200.0, 0.0, 0.0)
 
     def arrival(drive: Drive) -> tuple[float, float]:
@@ -77,6 +77,8 @@ def test_with_lag_a_step_takes_longer_than_a_pure_rate_limit_and_settles_gradual
     assert ideal_t == pytest.approx(300 / 1200, abs=0.002)
     assert lagged_t > ideal_t + lagged.lag_s
     assert lagged_tail > 2 * ideal_tail  # it creeps in on the target rather than arriving at full speed
+    accel_only_t, _ = arrival(Drive(1200.0, 30000.0, 0.0))
+    assert lagged_t > accel_only_t + lagged.lag_s  # the lag itself slows the approach, not only the accel limit
 
 
 def test_a_step_through_the_pty_settles_later_than_a_rate_limit_and_never_overshoots(tmp_path) -> None:
