@@ -185,3 +185,81 @@ class Rig:
 def sine(amp_deg=4.0, hz=0.1):
     a = math.radians(amp_deg)
     return lambda t: (a * math.sin(2 * math.pi * hz * t / 1e9), a * math.cos(2 * math.pi * hz * t / 1e9), 0.5 * a)
+
+
+def _dd_weights(ts: list[float]) -> list[float]:
+    """Weights w_i of the divided difference x[t_0..t_m] = Σ w_i·x_i (distinct nodes)."""
+    return [1.0 / math.prod(ti - tj for j, tj in enumerate(ts) if j != i) for i, ti in enumerate(ts)]
+
+
+def real_time_violations(
+    frames: list[tuple[int, tuple[int, int, int]]],
+    limits: EnvelopeLimits,
+    kin: KinematicsConfig,
+    *,
+    rate_deg_s: float | None = None,
+    accel_deg_s2: float | None = None,
+    jerk_deg_s3: float | None = None,
+    spans: tuple[int, ...] = (1, 2, 5, 10),
+) -> list[tuple[str, int, int, float, float]]:
+    """Every limit broken in REAL time by written frames ``(now_ns, counts)``, as
+    ``(what, axis, frame index, measured, allowed)``; empty when all hold.
+
+    The measure is the divided differences of the written samples at their real stamps: rate
+    ``x[t₀,t₁]``, acceleration ``2·x[t₀,t₁,t₂]``, jerk ``6·x[t₀..t₃]``. A C² trajectory whose first
+    three derivatives stay within the limits gives samples within them at any stamps (mean value
+    theorem for divided differences). Over every ``n``-th frame (``spans``) too: a slow excess
+    that hides inside one frame's rounding allowance shows over longer spans. The allowance is
+    exactly what rounding each pose to integer counts can do to that divided difference:
+    ``q·m!·Σ|w_i|`` for the actual nodes. Motor speed: count differences over elapsed time,
+    plus one count of rounding. The box and motor angles as :func:`check_frames`.
+    """
+    g = kin.geometry
+    cpd = min(m.counts_per_deg for m in kin.motors)
+    quant = (0.5 / (cpd * g.pitch_gain), 0.5 / (cpd * g.roll_gain), 0.5 / (cpd * g.yaw_gain))
+    caps = (
+        rate_deg_s if rate_deg_s is not None else limits.rate_max_deg_s,
+        accel_deg_s2 if accel_deg_s2 is not None else limits.accel_max_deg_s2,
+        jerk_deg_s3 if jerk_deg_s3 is not None else limits.jerk_max_deg_s3,
+    )
+    names = ("rate", "accel", "jerk")
+    out: list[tuple[str, int, int, float, float]] = []
+    motor_max = limits.motor_angle_max_deg
+    front_max = min(limits.front_travel_deg, motor_max)
+    times = [t / 1e9 for t, _ in frames]
+    poses = [[math.degrees(v) for v in counts_to_pose(c, kin)] for _, c in frames]
+    for k, ((_, counts), pose) in enumerate(zip(frames, poses, strict=True)):
+        for i, (m, c) in enumerate(zip(kin.motors, counts, strict=True)):
+            angle = abs(c - m.centre_count) / m.counts_per_deg
+            if angle > motor_max + 0.5 / m.counts_per_deg:
+                out.append(("motor angle", i, k, angle, motor_max))
+        pitch, roll, yaw = pose
+        if not limits.pitch_min_deg - quant[0] - 1e-9 <= pitch <= limits.pitch_max_deg + quant[0] + 1e-9:
+            out.append(("pitch box", 0, k, pitch, limits.pitch_max_deg))
+        if abs(roll) > limits.roll_max_deg + quant[1] + 1e-9:
+            out.append(("roll box", 1, k, roll, limits.roll_max_deg))
+        if abs(yaw) > limits.yaw_max_deg + quant[2] + 1e-9:
+            out.append(("yaw box", 2, k, yaw, limits.yaw_max_deg))
+        front = g.pitch_gain * abs(pitch) + g.roll_gain * abs(roll)
+        if front > front_max + 1.0 / cpd + 1e-9:
+            out.append(("front travel", 0, k, front, front_max))
+    for k in range(1, len(frames)):
+        h = times[k] - times[k - 1]
+        for i, m in enumerate(kin.motors):
+            speed = abs(frames[k][1][i] - frames[k - 1][1][i]) / h
+            allowed = limits.motor_speed_max_deg_s * m.counts_per_deg + 1.0 / h
+            if speed > allowed:
+                out.append(("motor speed", i, k, speed / m.counts_per_deg, limits.motor_speed_max_deg_s))
+    for n in spans:
+        for order in (1, 2, 3):
+            fact = math.factorial(order)
+            for k in range(order * n, len(frames)):
+                idx = [k - (order - i) * n for i in range(order + 1)]
+                w = _dd_weights([times[i] for i in idx])
+                slack = fact * sum(abs(v) for v in w)
+                for axis in range(3):
+                    value = fact * sum(wi * poses[i][axis] for wi, i in zip(w, idx, strict=True))
+                    allowed = caps[order - 1] + quant[axis] * slack + 1e-9 * slack
+                    if abs(value) > allowed:
+                        out.append((names[order - 1], axis, k, value, caps[order - 1]))
+    return out

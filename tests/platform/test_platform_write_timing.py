@@ -1,49 +1,92 @@
-"""When the core writes: a fresh command goes to the serial line at once, and writes are never
-closer together than the envelope's frame period, whatever the arrival timing."""
+"""When the core writes, and what the writes do in REAL time.
+
+A fresh command goes to the serial line at once and writes are never closer together than the
+envelope's frame period. The limits must hold against elapsed wall time: the written samples are
+checked at their real stamps (the ``now_ns`` of the core step that emitted the bytes), whatever
+the arrival pattern — jitter, bursts, gaps — and so are soft start and the two parks with their
+own lower limits.
+"""
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import math
+import random
 from collections.abc import Callable
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from platform_sim import MS, IdealPlant, check_frames
+from platform_sim import MS, IdealPlant, real_time_violations
 
 from drivesim.services.platform import smc3
 from drivesim.services.platform.core import CoreConfig, Mode, PlatformCore
-from drivesim.services.platform.envelope import PoseCommand
+from drivesim.services.platform.envelope import EnvelopeLimits, EnvelopeRegion, PoseCommand
+from drivesim.services.platform.kinematics import Pose
 
-CFG = CoreConfig()
+CFG = CoreConfig(limits=EnvelopeLimits(frame_period_s=0.8 / 90))  # as the service sets it at 90 Hz
 PERIOD_NS = round(CFG.limits.frame_period_s * 1e9)
 TICK_NS = 5 * MS
+REGION = EnvelopeRegion(CFG.limits, CFG.kinematics.geometry)
+PoseFn = Callable[[int], tuple[float, float, float]]
+
+# Known hole (issue #17, hole 4): the limiter bounds per written frame with a fixed dt, while writes
+# follow arrivals, so the bounds do not hold in real time. Strict: this fails once it is fixed.
+REAL_TIME_HOLE = pytest.mark.xfail(strict=True, reason="issue #17 hole 4: limits hold per frame, not per second")
 
 
-def drive(
-    arrivals_ns: list[int], pose_fn: Callable[[int], tuple[float, float, float]], end_ns: int
-) -> tuple[list, IdealPlant]:
-    """Feed commands at the given times and shell ticks every 5 ms; return per-step records."""
-    core = PlatformCore(CFG, now_ns=0)
-    plant = IdealPlant(core)
-    events = sorted({*arrivals_ns, *range(TICK_NS, end_ns, TICK_NS)})
-    arrivals = set(arrivals_ns)
-    steps = []
-    seq = 0
-    armed = False
-    for now in events:
-        cmd = None
-        if now in arrivals:
-            seq += 1
-            cmd = PoseCommand(seq, now, *pose_fn(now))
-        if not armed and now >= 100 * MS:
-            assert core.arm(now) is None
-            armed = True
-        out = core.step(now, cmd)
-        plant.apply(now, out)
+class Drive:
+    """A core and an ideal plant stepped as the shell steps them: at each arrival, at its own
+    ticks (with jitter), and at the core's ``next_write_ns`` wake-ups. Records each write's mode."""
+
+    def __init__(self, config: CoreConfig = CFG) -> None:
+        self.core = PlatformCore(config, now_ns=0)
+        self.plant = IdealPlant(self.core)
+        self.seq = 0
+        self.now = 0
+        self.write_modes: list[tuple[Mode, Mode]] = []  # (mode before, mode after) per write
+        self.steps: list[tuple[int, bool, Mode, bool]] = []
+
+    def run(self, arrivals_ns: list[int], pose_fn: PoseFn, end_ns: int, ticks_ns: list[int] | None = None) -> None:
+        ticks = ticks_ns if ticks_ns is not None else list(range(self.now + TICK_NS, end_ns, TICK_NS))
+        events = [(t, 1) for t in arrivals_ns] + [(t, 0) for t in ticks]
+        heapq.heapify(events)
+        while events:
+            now, kind = heapq.heappop(events)
+            if now < self.now or now >= end_ns:
+                continue
+            cmd = None
+            if kind == 1:
+                self.seq += 1
+                cmd = PoseCommand(self.seq, now, *pose_fn(now))
+            self.step(now, cmd)
+            wake = self.core.next_write_ns()
+            if wake is not None and wake > now:
+                heapq.heappush(events, (wake, 2))
+        self.now = end_ns
+
+    def step(self, now: int, cmd: PoseCommand | None) -> None:
+        self.now = now
+        before = self.core.mode
+        out = self.core.step(now, cmd)
+        self.plant.apply(now, out)
         wrote = bool(out.serial and smc3.decode_targets(out.serial))
-        steps.append((now, cmd is not None, core.mode, wrote))
-    return steps, plant
+        if wrote:
+            self.write_modes.append((before, self.core.mode))
+        self.steps.append((now, cmd is not None, self.core.mode, wrote))
+
+    def arm(self, pose_fn: PoseFn) -> None:
+        """A steady 90 Hz second, arm, and follow until ACTIVE."""
+        start = self.now
+        self.run([start + round(k * 1e9 / 90) for k in range(1, 10)], pose_fn, start + 100 * MS)
+        assert self.core.arm(self.now) is None
+        t = self.now
+        deadline = t + 20_000 * MS
+        while self.core.mode is not Mode.ACTIVE and t < deadline:
+            self.run([t + round(k * 1e9 / 90) for k in range(1, 91)], pose_fn, t + 1000 * MS)
+            t = self.now
+        assert self.core.mode is Mode.ACTIVE
 
 
 def sway(now_ns: int) -> tuple[float, float, float]:
@@ -53,33 +96,145 @@ def sway(now_ns: int) -> tuple[float, float, float]:
 
 def test_at_90_hz_every_command_is_written_on_arrival_and_ticks_take_no_slot() -> None:
     arrivals = [round(k * 1e9 / 90) for k in range(1, 90 * 6)]
-    steps, _ = drive(arrivals, sway, 6000 * MS)
-    active = [s for s in steps if s[2] is Mode.ACTIVE]
+    d = Drive()
+    d.arm(sway)
+    d.run([d.now + a for a in arrivals], sway, d.now + 6000 * MS)
+    active = [s for s in d.steps[-900:] if s[2] is Mode.ACTIVE]
     assert len(active) > 200, "the core never became active"
-    with_command = [s for s in active if s[1]]
-    ticks_only = [s for s in active if not s[1]]
-    assert all(wrote for _, _, _, wrote in with_command)
-    assert not any(wrote for _, _, _, wrote in ticks_only)
+    assert all(wrote for _, cmd, _, wrote in active if cmd)
+    assert not any(wrote for _, cmd, _, wrote in active if not cmd)
 
 
-@settings(max_examples=30, deadline=None)
-@given(st.lists(st.integers(1, 30), min_size=150, max_size=400), st.floats(0.1, 2.0))
-def test_writes_keep_the_frame_period_and_the_limits_for_any_arrival_timing(gaps_ms: list[int], hz: float) -> None:
-    arrivals, t = [], 0
-    for gap in gaps_ms:
-        t += gap * MS
-        arrivals.append(t)
-    amp = math.radians(6.0)
+# -- arrival patterns and motions ----------------------------------------------------------------
 
-    def pose(now_ns: int) -> tuple[float, float, float]:
-        w = 2 * math.pi * hz * now_ns / 1e9
-        return (amp * math.sin(w), amp * math.cos(w), amp * math.sin(0.5 * w))
 
-    # Arm only after a steady second: prefix a 90 Hz stream so arming succeeds.
-    prefix = [round(k * 1e9 / 90) for k in range(1, 130)]
-    shifted = [prefix[-1] + a for a in arrivals]
-    _steps, plant = drive(prefix + shifted, pose, shifted[-1] + 500 * MS)
-    times = [t for t, _ in plant.frames]
+@st.composite
+def arrival_gaps_ms(draw: st.DrawFn) -> list[float]:
+    """Gaps between command arrivals: 90 Hz with 0–20 ms jitter, bursts, gaps up to 90 ms."""
+    gaps: list[float] = []
+    jitter = draw(st.floats(0.0, 20.0))
+    n = draw(st.integers(120, 300))
+    while len(gaps) < n:
+        kind = draw(st.sampled_from(["jitter"] * 6 + ["burst", "gap"]))
+        if kind == "jitter":
+            gaps.append(max(0.05, 1000 / 90 + draw(st.floats(-jitter / 2, jitter / 2))))
+        elif kind == "burst":
+            n = draw(st.integers(2, 5))
+            gaps += [draw(st.floats(0.05, 1.0 / n)) for _ in range(n)]
+        else:
+            gaps.append(draw(st.floats(20.0, 90.0)))
+    return gaps
+
+
+@st.composite
+def motions(draw: st.DrawFn) -> PoseFn:
+    """Target motions that push every limit: large sinusoids, steps to the corners, reversals."""
+    kind = draw(st.sampled_from(["sine", "corners", "reversal"]))
+    if kind == "sine":
+        amp = math.radians(draw(st.floats(3.0, 12.0)))
+        hz = draw(st.floats(0.3, 3.0))
+
+        def sine(now_ns: int) -> tuple[float, float, float]:
+            w = 2 * math.pi * hz * now_ns / 1e9
+            return (amp * math.sin(w), amp * math.cos(w), amp * math.sin(0.5 * w))
+
+        return sine
+    hold_ms = draw(st.integers(40, 400)) if kind == "corners" else draw(st.integers(60, 150))
+    corners = draw(st.lists(st.tuples(*[st.sampled_from([-1.0, -0.5, 0.0, 0.5, 1.0])] * 3), min_size=2, max_size=6))
+
+    def steps(now_ns: int) -> tuple[float, float, float]:
+        c = corners[(now_ns // (hold_ms * MS)) % len(corners)]
+        return (c[0], c[1], c[2])  # far outside: clamped to the envelope's corners and edges
+
+    return steps
+
+
+def ticks_with_jitter(start: int, end: int, jitter_ms: float, rnd: random.Random) -> list[int]:
+    """The shell's own ticks: every 5 ms, late by up to jitter_ms (a loaded machine)."""
+    out, t = [], start
+    while t < end:
+        t += TICK_NS + round(rnd.uniform(0.0, jitter_ms) * MS)
+        out.append(t)
+    return out
+
+
+def worst(violations: list[tuple[str, int, int, float, float]]) -> str:
+    by_kind: dict[str, tuple[float, float]] = {}
+    for what, _axis, _k, value, cap in violations:
+        if abs(value) > by_kind.get(what, (0.0, 0.0))[0]:
+            by_kind[what] = (abs(value), cap)
+    return ", ".join(f"{w}: {v:.4g} > {c:g}" for w, (v, c) in sorted(by_kind.items()))
+
+
+@REAL_TIME_HOLE
+@settings(max_examples=25, deadline=None)
+@given(arrival_gaps_ms(), motions())
+def test_the_limits_hold_in_real_time_for_any_arrival_pattern(gaps_ms: list[float], motion: PoseFn) -> None:
+    d = Drive()
+    d.arm(lambda _t: (0.0, 0.0, 0.0))
+    start = len(d.plant.frames)
+    arrivals = [d.now + round(ms * MS) for ms in itertools.accumulate(gaps_ms)]
+    d.run(arrivals, motion, arrivals[-1] + 50 * MS)
+    frames = d.plant.frames[start - 3 :]
+    times = [t for t, _ in frames]
     assert all(b - a >= PERIOD_NS for a, b in itertools.pairwise(times))
-    # One limiter step per write: the per-frame limits hold over the write sequence itself.
-    check_frames([(k * PERIOD_NS, c) for k, (_, c) in enumerate(plant.frames)], CFG.limits, CFG.kinematics)
+    violations = real_time_violations(frames, CFG.limits, CFG.kinematics)
+    assert not violations, worst(violations)
+
+
+# -- soft start and the parks, with their own lower limits -----------------------------------------
+
+
+def mode_frames(d: Drive, mode: Mode, skip_s: float = 0.0) -> list[tuple[int, tuple[int, int, int]]]:
+    frames = [f for f, m in zip(d.plant.frames, d.write_modes, strict=True) if m == (mode, mode)]
+    return [f for f in frames if f[0] >= frames[0][0] + skip_s * 1e9] if frames else []
+
+
+@settings(max_examples=6, deadline=None)
+@given(
+    st.floats(0.0, 20.0),
+    st.floats(0.0, 4.0),
+    st.tuples(*[st.sampled_from([-4.0, -2.0, 2.0, 4.0])] * 3),
+    st.sampled_from(["disarm", "watchdog"]),
+    st.integers(0, 2**31 - 1),
+)
+def test_soft_start_and_parks_hold_their_limits_in_real_time(
+    jitter_ms: float, tick_jitter_ms: float, target_deg: tuple[float, float, float], park: str, seed: int
+) -> None:
+    target = REGION.clamp(Pose(*(math.radians(v) for v in target_deg)))
+    rnd = random.Random(seed)
+
+    def stream(start: int, end: int) -> list[int]:
+        """90 Hz with 0..jitter_ms of jitter."""
+        out, t = [], start
+        while t < end:
+            t += round((1000 / 90 + rnd.uniform(-jitter_ms / 2, jitter_ms / 2)) * MS)
+            out.append(t)
+        return out
+
+    d = Drive()
+    d.run(stream(0, 100 * MS), lambda _t: target, 100 * MS)
+    assert d.core.arm(d.now) is None
+    # Soft start towards a tilted target (≥ 2° per axis away: several seconds at ≤ 3°/s).
+    while d.core.mode is not Mode.ACTIVE and d.now < 30_000 * MS:
+        end = d.now + 1000 * MS
+        d.run(stream(d.now, end), lambda _t: target, end, ticks_with_jitter(d.now, end, tick_jitter_ms, rnd))
+    assert d.core.mode is Mode.ACTIVE
+    soft = mode_frames(d, Mode.SOFT_START)
+    assert len(soft) > 100
+    violations = real_time_violations(soft, CFG.limits, CFG.kinematics, rate_deg_s=3.0, accel_deg_s2=10.0)
+    assert not violations, "soft start: " + worst(violations)
+    end = d.now + 8000 * MS
+    if park == "disarm":
+        assert d.core.disarm(d.now) is None
+        more = stream(d.now, end)  # the stream goes on: a normal park, ≤ 3°/s
+        rate, accel = 3.0, 10.0
+    else:
+        more = []  # the stream stops: the watchdog parks, ≤ 10°/s
+        rate, accel = 10.0, 20.0
+    d.run(more, lambda _t: target, end, ticks_with_jitter(d.now, end, tick_jitter_ms, rnd))
+    assert d.core.mode is Mode.PARKED
+    parking = mode_frames(d, Mode.PARKING)
+    assert len(parking) > 50
+    violations = real_time_violations(parking, CFG.limits, CFG.kinematics, rate_deg_s=rate, accel_deg_s2=accel)
+    assert not violations, f"{park} park: " + worst(violations)
