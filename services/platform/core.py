@@ -71,6 +71,13 @@ MOVING_MODES = frozenset({Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING})
 # How far the firmware's read-back target may sit from the read-back position before the seat is
 # held where it stands: both are 8 bit (4 counts a step), so 4 counts of each plus one of margin.
 HOLD_TOLERANCE_COUNTS = 9.0
+# The write grid: its phase moves at most this much per slot (so the spacing stays within
+# ±0.1 ms of the frame period, under 1 % of an 11 ms frame: it re-locks onto a stream 5 ms off in
+# half a second), towards this margin after the late arrivals; a shell late by more than this many
+# slots starts a new grid.
+PHASE_STEP_NS = 100_000
+PHASE_MARGIN_NS = 200_000
+MAX_CATCH_UP_SLOTS = 12
 
 
 class Reason(Enum):
@@ -399,8 +406,10 @@ class PlatformCore:
         self._target: Pose | None = None
         self.commanded_pose: Pose | None = None
         self._emitting = False
-        self._next_frame_ns = now_ns
-        self._unwritten = False  # a fresh command is waiting for its write slot
+        self._next_frame_ns = now_ns  # the next write slot (a uniform grid while frames go out)
+        self._arrivals: deque[int] = deque(maxlen=128)  # receive times of the followed commands
+        self._steer_ns = 0  # what is left of the grid's phase correction
+        self._slots_since_steer = 0
         self._park_fast = False
         self.limited_pose: Pose | None = None
         self.motor_targets: tuple[int, int, int] | None = None
@@ -480,14 +489,15 @@ class PlatformCore:
         if mode in (Mode.FAULT, Mode.ESTOP):
             self._return_to = (mode, Reason.PARK_DONE, f"parked by the operator; {mode.value} still latched")
         if self._emitting:
-            # A controlled stop is still braking: the park takes over from the limiter's state.
+            # A controlled stop is still braking: the park takes over from the limiter's state
+            # (and its write grid).
             self.ramp.reset(self.limiter.rest_pose)
         else:
             self.limiter.reset(measured)
             self.ramp.reset(self.limiter.output)
+            self._next_frame_ns = now_ns
         self._park_fast = False
         self._emitting = True
-        self._next_frame_ns = now_ns
         self._transition(now_ns, Mode.PARKING, Reason.OPERATOR_PARK)
         return None
 
@@ -569,8 +579,35 @@ class PlatformCore:
     # -- the tick -------------------------------------------------------------------------------
 
     def next_write_ns(self) -> int | None:
-        """When a command that arrived too soon may be written (None: nothing waiting)."""
-        return self._next_frame_ns if self._unwritten and self._emitting else None
+        """The next write slot while frames go out (None: nothing to write on the grid)."""
+        return self._next_frame_ns if self._emitting and self.link_ok else None
+
+    def slot_due(self, now_ns: int) -> bool:
+        """Whether a step now writes a frame (a command handed in now is written now)."""
+        return self._emitting and self.link_ok and now_ns >= self._next_frame_ns
+
+    def _phase_step(self) -> int:
+        """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS): towards just after the 99th
+        percentile of the recent arrivals' phases relative to the grid, plus a margin."""
+        self._slots_since_steer += 1
+        arrivals = self._arrivals
+        if self.mode not in (Mode.SOFT_START, Mode.ACTIVE) or len(arrivals) < 16:
+            return 0
+        if self._slots_since_steer >= 8:
+            self._slots_since_steer = 0
+            slot, ref, half = self._frame_ns, self._next_frame_ns, self._frame_ns // 2
+            mean_gap = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
+            if not 0.9 * slot <= mean_gap <= 1.1 * slot:
+                # Not one command per frame period (a stream at another rate, a burst after a
+                # stall): there is no phase to lock onto; the grid keeps its own.
+                self._steer_ns = 0
+                return 0
+            # Each arrival's phase relative to the slots, in (-T/2, T/2]: > 0 came after its slot.
+            late = sorted(((a - ref + half) % slot) - half for a in arrivals)
+            self._steer_ns = late[min(len(late) - 1, (99 * len(late)) // 100)] + PHASE_MARGIN_NS
+        step = max(-PHASE_STEP_NS, min(PHASE_STEP_NS, self._steer_ns))
+        self._steer_ns -= step
+        return step
 
     def step(self, now_ns: int, command: PoseCommand | None = None) -> CoreOutput:
         fresh = command is not None and self.gate.check(now_ns, command) is None
@@ -579,6 +616,9 @@ class PlatformCore:
             if last is None or now_ns - last > self._watchdog_ns:
                 self._stream_start_ns = now_ns  # a new steady stream starts here
             self._last_valid_ns = now_ns
+            # Its receive time: the write grid's phase is steered to come just after nearly all
+            # of them, so a command rarely waits long for its slot (see _phase_step).
+            self._arrivals.append(command.stamp_ns)
             self.commanded_pose = command.pose
             self._target = self.region.clamp(command.pose)
 
@@ -588,29 +628,31 @@ class PlatformCore:
         mode = self.mode
         if mode is Mode.ARMING:
             self._arming(now_ns)
-        elif mode in (Mode.SOFT_START, Mode.ACTIVE) and not self._stream_alive(now_ns):
+        elif mode in (Mode.SOFT_START, Mode.ACTIVE) and not self._stream_alive_at_next_slot(now_ns):
             self._start_park(now_ns, fast=True, reason=Reason.WATCHDOG)
 
         out = bytearray()
-        # One limiter frame per write, and writes never closer than the frame period: the
-        # envelope's per-frame bounds are computed for that period, so they hold in real time.
-        # A fresh command is written at once (the seat moves on the frame that drew the
-        # picture); without commands (soft start, parking) the ticks pace the frames. While
-        # following a live stream, a tick writes only if the stream is a whole period late, so
-        # a tick never takes the slot the next command should have.
-        # A command that came too soon after the last write waits for its slot (see
-        # next_write_ns) rather than being dropped.
-        if fresh:
-            self._unwritten = True
-        due = now_ns >= self._next_frame_ns
-        if due and self.mode in (Mode.SOFT_START, Mode.ACTIVE) and not self._unwritten:
-            due = now_ns >= self._next_frame_ns + self._frame_ns
-        if self._emitting and self.link_ok and due:
-            self._frame(now_ns)
-            if self.motor_targets is not None:
-                out += smc3.encode_targets(channel_targets(self.motor_targets, self.kinematics))
-            self._next_frame_ns = now_ns + self._frame_ns
-            self._unwritten = False
+        # Frames go out on the core's own clock: one limiter frame per slot, slots exactly one
+        # frame period apart (the grid's phase follows the command arrivals by at most
+        # PHASE_STEP_NS a slot, see _phase_step). The envelope's bounds are per frame of a
+        # uniform grid, so on the written frames they hold in real time, whatever the commands'
+        # arrival pattern: a command waits for the next slot. A slot the shell was late for by a
+        # whole period is stepped without being written (the trajectory stays on the grid; a
+        # subset of a uniform grid keeps every bound).
+        if self._emitting and self.link_ok and now_ns >= self._next_frame_ns:
+            slot = self._frame_ns
+            missed = min((now_ns - self._next_frame_ns) // slot, MAX_CATCH_UP_SLOTS)
+            for k in range(missed):
+                if not self._emitting:
+                    break
+                self._frame(self._next_frame_ns + k * slot, written=False)
+            if self._emitting:
+                self._frame(now_ns)
+                if self.motor_targets is not None:
+                    out += smc3.encode_targets(channel_targets(self.motor_targets, self.kinematics))
+            self._next_frame_ns += (missed + 1) * slot + self._phase_step()
+            if self._next_frame_ns <= now_ns:  # later than MAX_CATCH_UP_SLOTS: a new grid from here
+                self._next_frame_ns = now_ns + slot
         elif self.link_ok and not self._emitting and self.mode not in MOVING_MODES:
             hold = self._hold_targets(now_ns)
             if hold is not None:
@@ -728,6 +770,15 @@ class PlatformCore:
             return Refusal.OUTSIDE_ENVELOPE
         return None
 
+    def _stream_alive_at_next_slot(self, now_ns: int) -> bool:
+        """The watchdog while frames go out: judged for the next write slot, so the first park
+        frame goes out no later than ``watchdog_timeout_s`` after the last valid command."""
+        last = self._last_valid_ns
+        if last is None:
+            return False
+        when = max(now_ns, self._next_frame_ns) if self._emitting else now_ns
+        return when - last <= self._watchdog_ns
+
     def _stream_alive(self, now_ns: int) -> bool:
         last = self._last_valid_ns
         return last is not None and now_ns - last <= self._watchdog_ns
@@ -760,8 +811,9 @@ class PlatformCore:
         self._park_fast = fast
         self._transition(now_ns, Mode.PARKING, reason)
 
-    def _frame(self, now_ns: int) -> None:
-        """One frame period of motion: choose the reference for this mode, limit, record."""
+    def _frame(self, now_ns: int, *, written: bool = True) -> None:
+        """One frame period of motion: choose the reference for this mode, limit, record.
+        ``written`` False: a slot stepped but not sent (the shell was late for it)."""
         cfg = self.config
         dt = self.limits.frame_period_s
         deg = self._deg
@@ -792,9 +844,10 @@ class PlatformCore:
         pose = self.limiter.step(ref)
         counts = pose_to_counts(pose, self.kinematics)
         self.limited_pose = pose
-        self.motor_targets = counts
-        self._sent_history.append((now_ns, counts))
-        self.frames_sent += 1
+        if written:
+            self.motor_targets = counts
+            self._sent_history.append((now_ns, counts))
+            self.frames_sent += 1
         if mode is Mode.PARKING and self.limiter.stationary and self.ramp.distance(self._park_pose) == 0.0:
             self._emitting = False
             if self._return_to is not None:

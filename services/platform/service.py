@@ -79,6 +79,9 @@ OPEN_WARNING = (
     "Nobody should be seated when the platform service starts or reconnects, unless the board's "
     "reset-on-open is disabled in hardware (docs/platform.md)."
 )
+# A frame id this far ahead of what was seen is junk (a flood, a broken sender), not a frame: one
+# such message would otherwise make every later real frame look old (10 s of frames at 90 Hz).
+MAX_FRAME_JUMP = 900
 MAX_SOURCES = 16  # cueing instances tracked at once: a flood of made-up names must not grow the table
 MAX_BACKLOG = 4  # unwritten frames of the followed instance before the newest jumps the queue
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
@@ -106,7 +109,7 @@ class PlatformParams(Params):
     serial_port: str = param(DEFAULT_PORT, "serial device of the SMC3 controller (or the emulator's link)", live=False)
     baudrate: int = param(BAUDRATE, "serial speed", live=False)
     frame_rate_hz: float = param(
-        90.0, "physics frame rate the platform serves; writes are spaced at least 0.8 periods apart",
+        90.0, "physics frame rate the platform serves; frames are written on a grid of this rate",
         unit="Hz", min=20.0, max=1000.0, live=False,
     )  # fmt: skip
     tick_hz: float = param(200.0, "own tick rate for the watchdog, parking and feedback polls", unit="Hz",
@@ -144,9 +147,9 @@ class PlatformParams(Params):
 
 
 def core_config(p: PlatformParams) -> CoreConfig:
-    # The envelope's per-frame bounds are computed for the shortest write spacing: 0.8 of a
-    # physics period leaves room for arrival jitter, so a 90 Hz stream is written frame by frame.
-    limits = {"frame_period_s": max(0.001, min(0.05, 0.8 / p.frame_rate_hz)), **p.limits}
+    # The core writes on its own grid, one frame per physics period (its phase follows the
+    # commands' arrivals), so the envelope's per-frame bounds are computed for that period.
+    limits = {"frame_period_s": max(0.001, min(0.05, 1.0 / p.frame_rate_hz)), **p.limits}
     try:
         return CoreConfig(
             limits=EnvelopeLimits.from_mapping(limits),
@@ -208,9 +211,7 @@ class PlatformService(Core):
         self._fade_pose: Pose | None = None  # or from this frozen pose (dead outgoing, re-switch)
         self._fade_start_ns = 0
         self._last_command_frame = -1
-        self._frame_ns = round(self.config.limits.frame_period_s * 1e9)
         self._max_age_ns = round(self.config.limits.command_max_age_s * 1e9)
-        self._next_write_ns = 0  # the core writes targets at most once per frame period
         self._arrival_to_write_ns: deque[int] = deque(maxlen=16384)
         self._stale_counted = -1
         self._lag_reported: str | None = None  # the instance whose lag was reported (once)
@@ -298,9 +299,7 @@ class PlatformService(Core):
         return out
 
     def next_wakeup_ns(self, now_ns: int) -> int | None:
-        pending = self.core.next_write_ns() if self.core is not None else None
-        if self._unwritten() and self._next_write_ns > now_ns:  # a frame waits for its slot
-            pending = self._next_write_ns if pending is None else min(pending, self._next_write_ns)
+        pending = self.core.next_write_ns() if self.core is not None else None  # the next write slot
         return self._next_tick if pending is None else min(self._next_tick, pending)
 
     # -- the step ----------------------------------------------------------------------------
@@ -360,6 +359,9 @@ class PlatformService(Core):
             if msg.frame <= src.frame:
                 self.counters.add("commands_out_of_order")
                 continue
+            if src.frame >= 0 and msg.frame - src.frame > MAX_FRAME_JUMP:
+                self.counters.add("commands_frame_jump")
+                continue
             src.pose = Pose(msg.pose.pitch, msg.pose.roll, msg.pose.yaw)
             src.frame, src.recv_ns, src.alive = msg.frame, item.recv_ns, True
             src.history.append((msg.frame, src.pose, item.recv_ns))
@@ -369,9 +371,9 @@ class PlatformService(Core):
         # may write (also right after a switch or a failover: the new instance's frames the seat
         # has not had go out at once, so no frame is skipped).
         command = self._next_command(now_ns)
-        if command is None and now_ns < self._next_tick and self.core.mode in _FOLLOWING:
-            # A command that must wait for its write slot (or a faster stream than the seat is
-            # written at): kept, and nothing else to do until the slot or the next own tick.
+        if command is None and now_ns < self._next_tick and not self.core.slot_due(now_ns):
+            # A command that waits for its write slot: kept, and nothing else to do until the
+            # slot or the next own tick.
             self._note_physics_frame(inbox)
             return []
         out = self._tick(now_ns, command)
@@ -382,9 +384,17 @@ class PlatformService(Core):
 
     def _note_physics_frame(self, inbox: Inbox) -> None:
         # After the write: the next step's failover check sees physics at most one step older.
-        vehicle = inbox.latest("vehicle")
-        if vehicle is not None:
-            self._latest_physics_frame = max(self._latest_physics_frame, vehicle.msg.frame)
+        vehicle = inbox.fresh("vehicle")
+        if vehicle is None:
+            return
+        frame = vehicle.msg.frame
+        # Judged against the commands' frames (cueing answers physics frames): one spoofed or
+        # broken state far ahead must not make the followed instance look thousands of frames late.
+        newest = max((s.frame for s in self.sources.values()), default=-1)
+        if newest >= 0 and frame - newest > MAX_FRAME_JUMP:
+            self.counters.add("vehicle_frame_jump")
+            return
+        self._latest_physics_frame = max(self._latest_physics_frame, frame)
 
     def alive_changed(self, service: str, instance: str, alive: bool, now_ns: int) -> None:
         if service != "cueing":
@@ -411,8 +421,8 @@ class PlatformService(Core):
         src = self.sources.get(self.active)
         if src is None or src.frame <= self._last_command_frame:
             return None
-        if core.mode in _FOLLOWING and now_ns < self._next_write_ns:
-            return None  # too soon after the last write: it waits for its slot (next_wakeup_ns)
+        if core.mode in _FOLLOWING and not core.slot_due(now_ns):
+            return None  # it waits for the next write slot (next_wakeup_ns)
         waiting = []
         for frame, pose, recv_ns in src.history:
             if frame <= self._last_command_frame:
@@ -445,8 +455,6 @@ class PlatformService(Core):
         self._service_link(now_ns)
         result = core.step(now_ns, command)
         wrote_target = core.frames_sent != sent_before
-        if wrote_target:
-            self._next_write_ns = now_ns + self._frame_ns
         # The targets come from this command if the gate took it and the core wrote this step.
         from_command = command is not None and wrote_target and core.gate.accepted != accepted_before
         command_frame = command.seq if command is not None and from_command else -1

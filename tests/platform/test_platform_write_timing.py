@@ -15,25 +15,20 @@ import math
 import random
 from collections.abc import Callable
 
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from platform_sim import MS, IdealPlant, real_time_violations
 
 from drivesim.services.platform import smc3
-from drivesim.services.platform.core import CoreConfig, Mode, PlatformCore
+from drivesim.services.platform.core import PHASE_MARGIN_NS, PHASE_STEP_NS, CoreConfig, Mode, PlatformCore
 from drivesim.services.platform.envelope import EnvelopeLimits, EnvelopeRegion, PoseCommand
 from drivesim.services.platform.kinematics import Pose
 
-CFG = CoreConfig(limits=EnvelopeLimits(frame_period_s=0.8 / 90))  # as the service sets it at 90 Hz
+CFG = CoreConfig(limits=EnvelopeLimits(frame_period_s=1 / 90))  # as the service sets it at 90 Hz
 PERIOD_NS = round(CFG.limits.frame_period_s * 1e9)
 TICK_NS = 5 * MS
 REGION = EnvelopeRegion(CFG.limits, CFG.kinematics.geometry)
 PoseFn = Callable[[int], tuple[float, float, float]]
-
-# Known hole (issue #17, hole 4): the limiter bounds per written frame with a fixed dt, while writes
-# follow arrivals, so the bounds do not hold in real time. Strict: this fails once it is fixed.
-REAL_TIME_HOLE = pytest.mark.xfail(strict=True, reason="issue #17 hole 4: limits hold per frame, not per second")
 
 
 class Drive:
@@ -51,6 +46,9 @@ class Drive:
     def run(self, arrivals_ns: list[int], pose_fn: PoseFn, end_ns: int, ticks_ns: list[int] | None = None) -> None:
         ticks = ticks_ns if ticks_ns is not None else list(range(self.now + TICK_NS, end_ns, TICK_NS))
         events = [(t, 1) for t in arrivals_ns] + [(t, 0) for t in ticks]
+        wake = self.core.next_write_ns()  # a slot pending from the previous run: the shell wakes for it
+        if wake is not None:
+            events.append((max(wake, self.now), 2))
         heapq.heapify(events)
         while events:
             now, kind = heapq.heappop(events)
@@ -94,15 +92,23 @@ def sway(now_ns: int) -> tuple[float, float, float]:
     return (math.radians(2.0) * math.sin(1.3 * t), math.radians(3.0) * math.sin(0.7 * t), 0.0)
 
 
-def test_at_90_hz_every_command_is_written_on_arrival_and_ticks_take_no_slot() -> None:
-    arrivals = [round(k * 1e9 / 90) for k in range(1, 90 * 6)]
+def test_at_90_hz_every_command_is_written_at_the_next_slot_just_after_it() -> None:
+    # The grid's phase settles just after the arrivals (PHASE_MARGIN_NS), so once locked each
+    # command is written a fraction of a millisecond after it came, one write per command.
+    arrivals = [round(k * 1e9 / 90) + 3_700_000 for k in range(1, 90 * 8)]
     d = Drive()
     d.arm(sway)
-    d.run([d.now + a for a in arrivals], sway, d.now + 6000 * MS)
-    active = [s for s in d.steps[-900:] if s[2] is Mode.ACTIVE]
-    assert len(active) > 200, "the core never became active"
-    assert all(wrote for _, cmd, _, wrote in active if cmd)
-    assert not any(wrote for _, cmd, _, wrote in active if not cmd)
+    d.run([d.now + a for a in arrivals], sway, d.now + 8000 * MS)
+    last = [s for s in d.steps if s[0] >= d.now - 2000 * MS]
+    assert all(s[2] is Mode.ACTIVE for s in last), "the core never became active"
+    writes = [t for t, _cmd, _mode, wrote in last if wrote]
+    came = [t for t, cmd, _mode, _wrote in last if cmd]
+    assert abs(len(writes) - len(came)) <= 1
+    for t in writes:
+        before = max(a for a in came if a <= t) if any(a <= t for a in came) else None
+        if before is None:
+            continue
+        assert 0 <= t - before <= PHASE_MARGIN_NS + 2 * PHASE_STEP_NS, (t - before) / 1e6
 
 
 # -- arrival patterns and motions ----------------------------------------------------------------
@@ -166,7 +172,6 @@ def worst(violations: list[tuple[str, int, int, float, float]]) -> str:
     return ", ".join(f"{w}: {v:.4g} > {c:g}" for w, (v, c) in sorted(by_kind.items()))
 
 
-@REAL_TIME_HOLE
 @settings(max_examples=25, deadline=None)
 @given(arrival_gaps_ms(), motions())
 def test_the_limits_hold_in_real_time_for_any_arrival_pattern(gaps_ms: list[float], motion: PoseFn) -> None:
@@ -177,7 +182,11 @@ def test_the_limits_hold_in_real_time_for_any_arrival_pattern(gaps_ms: list[floa
     d.run(arrivals, motion, arrivals[-1] + 50 * MS)
     frames = d.plant.frames[start - 3 :]
     times = [t for t, _ in frames]
-    assert all(b - a >= PERIOD_NS for a, b in itertools.pairwise(times))
+    # On the core's own grid: a frame period apart (its phase moves ≤ PHASE_STEP_NS a slot), or
+    # whole periods where a slot was stepped but not written.
+    for a, b in itertools.pairwise(times):
+        slots = round((b - a) / PERIOD_NS)
+        assert slots >= 1 and abs((b - a) - slots * PERIOD_NS) <= slots * PHASE_STEP_NS, (a, b)
     violations = real_time_violations(frames, CFG.limits, CFG.kinematics)
     assert not violations, worst(violations)
 
@@ -238,3 +247,24 @@ def test_soft_start_and_parks_hold_their_limits_in_real_time(
     assert len(parking) > 50
     violations = real_time_violations(parking, CFG.limits, CFG.kinematics, rate_deg_s=rate, accel_deg_s2=accel)
     assert not violations, f"{park} park: " + worst(violations)
+
+
+def test_a_late_wake_up_keeps_the_write_grid() -> None:
+    # The shell may wake late for a slot (a busy host). The grid stays where it was: the next
+    # slots come on it (within the phase steering), and a slot missed entirely is stepped but not
+    # written, so the written frames stay a subset of one uniform grid.
+    d = Drive()
+    d.arm(sway)
+    core = d.core
+    slot = core.next_write_ns()
+    assert slot is not None
+    late = slot + 3 * MS
+    d.step(late, None)
+    following = core.next_write_ns()
+    assert following is not None and abs(following - (slot + PERIOD_NS)) <= PHASE_STEP_NS
+    very_late = following + 2 * PERIOD_NS + 1 * MS  # two whole slots missed
+    sent = core.frames_sent
+    d.step(very_late, None)
+    assert core.frames_sent == sent + 1  # one write for three slots
+    after = core.next_write_ns()
+    assert after is not None and abs(after - (following + 3 * PERIOD_NS)) <= 2 * PHASE_STEP_NS
