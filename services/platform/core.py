@@ -658,7 +658,9 @@ class PlatformCore:
             if hold is not None:
                 out += smc3.encode_targets(channel_targets(hold, self.kinematics))
         if self.link_ok:
-            if now_ns >= self._next_poll_ns:
+            if now_ns >= self._next_poll_ns or not self._feedback_fresh(now_ns):
+                # Without fresh read-back (just opened, a controller in its bootloader) every step
+                # asks: the first answer must come as soon as the firmware runs, to hold the seat.
                 out += smc3.FEEDBACK_POLL + smc3.STATUS_POLL
                 self._next_poll_ns = now_ns + round(self.config.feedback_poll_period_s * NS_PER_S)
             if self.firmware_version is None and now_ns >= self._next_version_ns:

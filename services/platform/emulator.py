@@ -92,6 +92,7 @@ class ReceivedFrame:
     cmd: str
     d1: int
     d2: int
+    position: float = -1.0  # for a target frame: where its motor was when it arrived (counts)
 
     @property
     def value16(self) -> int:
@@ -294,6 +295,7 @@ class Smc3Emulator:
             os.set_blocking(master, False)
             self._master_fd = master
             self._host_open = False
+            self._open_polls = 0
             tmp = self.link_path.with_name(self.link_path.name + ".tmp")
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
@@ -349,12 +351,15 @@ class Smc3Emulator:
         with self._lock:
             self._queue_raw(self._clock(), bytes(data))
 
-    def set_position(self, motor: int, counts: float) -> None:
-        """Move motor 1..3 by hand (someone pushes the seat); it then drives back to its target."""
+    def set_position(self, motor: int, counts: float, *, held: bool = False) -> None:
+        """Move motor 1..3 by hand (someone pushes the seat); it then drives back to its target.
+        ``held``: the firmware holds it there too (the seat as a previous session left it)."""
         with self._lock:
             self._advance(self._clock())  # the motion up to now happened before the push
             m = self._motors[_index(motor)]
             m.position, m.velocity = float(counts), 0.0
+            if held:
+                m.target = self._clip(m, round(counts))
 
     def set_motor_power(self, on: bool) -> None:
         """Cut (e-stop, tripped supply) or restore the motors' power; the board stays powered.
@@ -504,8 +509,14 @@ class Smc3Emulator:
                 if self._master_fd != fd:
                     continue
                 now = self._clock()
-                if not hung_up and not self._host_open:
-                    self._host_opened(now)
+                # An open is counted once the hang-up has been gone for two polls in a row: right
+                # after a (re)plug the kernel may report a poll without it before the pty settles.
+                if hung_up:
+                    self._open_polls = 0
+                elif not self._host_open:
+                    self._open_polls += 1
+                    if self._open_polls >= 2 or revents & select.POLLIN:
+                        self._host_opened(now)
                 data = b""
                 if revents & select.POLLIN:
                     try:
@@ -698,7 +709,9 @@ class Smc3Emulator:
         return encode_status_reply(motor, self._divider, bits, pwm)
 
     def _execute(self, now: float, cmd: int, d1: int, d2: int) -> None:
-        self._received.append(ReceivedFrame(now, chr(cmd), d1, d2))
+        c = chr(cmd)
+        where = self._motors["ABC".index(c)].position if c in "ABC" else -1.0
+        self._received.append(ReceivedFrame(now, c, d1, d2, where))
         self._last_frame_time = now  # every executed frame resets the comms timeout
         c = chr(cmd)
         if c in "ABC":
