@@ -23,13 +23,21 @@ the operator console (``drivesim experiment run``) or ``drivesim run experiment 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from drivesim.common.config import ConfigError, Params, param
-from drivesim.common.messages import ExperimentPhaseKind, ExperimentState, Message, SsqRecord
+from drivesim.common.messages import (
+    ExperimentPhaseKind,
+    ExperimentState,
+    Message,
+    PhysicsEvent,
+    PhysicsEventKind,
+    SsqRecord,
+)
 from drivesim.common.runtime import Call, ControlError, Core, Inbox, Input, Output
 from drivesim.common.topics import check_name
 from drivesim.services.experiment.engine import Command, Engine, Refused
@@ -40,6 +48,11 @@ from drivesim.services.experiment.seat import SeatWatch
 log = logging.getLogger("drivesim.experiment")
 
 STATE_PERIOD_NS = 1_000_000_000
+# A physics event is valid on the wire with any finite lap time and any detail; what the session
+# log keeps must be a lap time and JSON. Beyond these an event is refused or its detail repaired,
+# counted ('events_rejected', 'events_repaired') and named in last_error.
+MAX_LAP_S = 86_400.0
+MAX_CAUSE_CHARS = 200
 _DERIVED_TRIGGERS = {"session", "resume", "lap", "trial_end", "ssq", "end", "fms"}
 
 
@@ -199,11 +212,35 @@ class ExperimentService(Core):
                 self._note_failure(result.call, result.error, result.answered)
         self._observe_platform(inbox, now_ns)
         if self.engine is not None:
-            events = [item.msg for item in inbox.queued("events")]
+            events = [ev for item in inbox.queued("events") if (ev := self._checked(item.msg)) is not None]
             vehicle = inbox.latest("vehicle")
             self.engine.step(now_ns, events, vehicle.msg if vehicle is not None else None)
             self._flush(now_ns)
         return self._take_outbox() + self._state_output(now_ns)
+
+    def _checked(self, ev: PhysicsEvent) -> PhysicsEvent | None:
+        """``ev`` as the engine may use it: a lap's time is a time, ``full_lap`` a flag, a crash's
+        reason a short text; None for an event that cannot be used at all."""
+        if ev.kind is PhysicsEventKind.LAP and not 0.0 <= ev.lap_time <= MAX_LAP_S:
+            self.counters.add("events_rejected")
+            self.last_error = (
+                f"physics event at frame {ev.frame}: lap_time {ev.lap_time:.6g} s is not a lap time; ignored"
+            )
+            return None
+        detail = dict(ev.detail)
+        repaired = []
+        if not isinstance(detail.get("full_lap", True), bool):
+            del detail["full_lap"]  # as if absent: the engine's default
+            repaired.append("full_lap is not true/false")
+        reason = detail.get("reason", "")
+        if not isinstance(reason, str) or len(reason) > MAX_CAUSE_CHARS:
+            detail["reason"] = str(reason)[:MAX_CAUSE_CHARS]
+            repaired.append(f"reason cut to {MAX_CAUSE_CHARS} characters of text")
+        if not repaired:
+            return ev
+        self.counters.add("events_repaired")
+        self.last_error = f"physics event {ev.kind.value} at frame {ev.frame}: " + "; ".join(repaired)
+        return dataclasses.replace(ev, detail=detail)
 
     def _observe_platform(self, inbox: Inbox, now_ns: int) -> None:
         requested = self.engine.platform if self.engine is not None and self.engine.running else ""

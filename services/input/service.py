@@ -20,7 +20,9 @@ scripted driver does the same when it stops seeing vehicle states.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -35,6 +37,11 @@ from drivesim.services.physics.vehicle import VehicleParams
 
 _GEAR = {"D": GearSelector.DRIVE, "N": GearSelector.NEUTRAL, "R": GearSelector.REVERSE}
 PHYSICS_LIVE_NS = 50_000_000  # frames this recent mean physics is running (≥ 20 Hz)
+# What a car on the track can physically be: a state beyond these is valid on the wire but not a
+# car (1e308 m/s made the driver's curve preview infinite). Fields past them are clamped, counted
+# ('states_clamped') and named in last_error; the driver and the vibration never see them.
+MAX_SPEED = 150.0  # m/s (the cueing's bound too)
+MAX_POSITION = 1e6  # m from the origin: the track is a few km across
 
 
 class DeviceBackend(Protocol):
@@ -223,7 +230,7 @@ class InputService(Core):
     def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
         fresh = inbox.fresh("state")
         if fresh is not None:
-            self._state = fresh.msg
+            self._state = self._plausible(fresh.msg)
             self._state_recv_ns = fresh.recv_ns
             self._state_stamp_ns = fresh.publish_ns
         if self._next_tick_ns is not None and now_ns >= self._next_tick_ns:
@@ -250,6 +257,27 @@ class InputService(Core):
         if feedback is not None:
             out.append(("feedback", feedback))
         return out
+
+    def _plausible(self, state: VehicleState) -> VehicleState:
+        """``state`` with what the driver and the vibration read held to what a car can be:
+        speeds and positions clamped, the heading and the distance along a lap wrapped."""
+        clamped: dict[str, float] = {}
+        for name, bound in (("speed", MAX_SPEED), ("vx", MAX_SPEED), ("x", MAX_POSITION), ("y", MAX_POSITION)):
+            value = getattr(state, name)
+            lo = 0.0 if name == "speed" else -bound
+            if not lo <= value <= bound:
+                clamped[name] = min(max(value, lo), bound)
+        if not -math.pi <= state.heading <= math.pi:
+            clamped["heading"] = math.remainder(state.heading, 2.0 * math.pi)
+        if self.driver is not None and not 0.0 <= state.distance < self.driver.track.length:
+            clamped["distance"] = state.distance % self.driver.track.length
+        if not clamped:
+            return state
+        self.counters.add("states_clamped")
+        self.last_error = f"vehicle_state frame {state.frame}: " + ", ".join(
+            f"{name} {getattr(state, name):.6g} out of range, taken as {value:.6g}" for name, value in clamped.items()
+        )
+        return dataclasses.replace(state, **clamped)
 
     def _physics_live(self, now_ns: int) -> bool:
         return self._state_recv_ns is not None and now_ns - self._state_recv_ns < PHYSICS_LIVE_NS

@@ -70,6 +70,12 @@ def read_seq(payload: bytes) -> int | None:
     return None
 
 
+# A forward jump of the sequence larger than this is not loss: no recording runs long enough to
+# lose that many messages of one key (50 days at 1000 Hz). It is a publisher that started a new
+# sequence, or a bogus header (seq 2**64 - 1 after 0 once summed past what a status can carry).
+MAX_SEQ_GAP = 2**32
+
+
 @dataclass
 class SeqTracker:
     """Sequence continuity of one key, from each message's own ``seq`` header."""
@@ -91,6 +97,8 @@ class SeqTracker:
         missing = 0
         if self.last_seq is None:
             self.first_seq = seq
+        elif seq > self.last_seq + MAX_SEQ_GAP:
+            self.restarts += 1
         elif seq > self.last_seq + 1:
             missing = seq - self.last_seq - 1
             self.lost += missing
