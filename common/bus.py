@@ -107,9 +107,11 @@ class Counters:
         self._lock = threading.Lock()
         self._counts: collections.Counter[str] = collections.Counter()
 
+    MAX = 2**63 - 1  # a count saturates here: status must always encode, whatever a sender claimed
+
     def add(self, name: str, n: int = 1) -> None:
         with self._lock:
-            self._counts[name] += n
+            self._counts[name] = min(self.MAX, self._counts[name] + max(0, n))
 
     def get(self, name: str) -> int:
         with self._lock:

@@ -36,7 +36,8 @@ def tighten_timer_slack() -> bool:
 
 
 def use_realtime_priority(priority: int) -> str:
-    """Run this process, every thread of it and every thread started later, FIFO at ``priority``.
+    """Run the calling thread FIFO at ``priority``, the process's other threads one below it, and
+    every thread started later as its starting thread.
 
     For the services on the frame path (physics, cueing, the platform): at the normal priority a
     frame waits whenever the scheduler gives its core to anything else on the machine. Every
@@ -51,11 +52,17 @@ def use_realtime_priority(priority: int) -> str:
     if not hasattr(os, "sched_setscheduler"):
         return "no real-time scheduling on this system"
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        # Threads already running (numpy's BLAS pool starts at import) are moved too.
+        # Threads already running (numpy's BLAS pool, Zenoh's receive and callback threads, the
+        # background publishers) one step below the calling thread: whatever untrusted input
+        # arrives — a flood of junk decoded in Zenoh's threads — cannot keep the loop that calls
+        # this (the platform's watchdog and serial writes) from running.
+        me = threading.get_native_id()
+        below = max(1, priority - 1)
         for tid in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ():
-            with contextlib.suppress(ProcessLookupError):
-                os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+            if int(tid) != me:
+                with contextlib.suppress(ProcessLookupError):
+                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(below))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except PermissionError:
         return (
             "not permitted for this user (run as root, set LimitRTPRIO= in the systemd unit, "

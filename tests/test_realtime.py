@@ -17,26 +17,36 @@ PERMITTED = os.geteuid() == 0  # root here; elsewhere the refusal path is what r
 FIFO = os.SCHED_FIFO
 
 PROBE = """
-import json, os, threading
+import json, os, threading, time
 from drivesim.common.clock import use_realtime_priority
+ready, done = threading.Event(), threading.Event()
+before = {}
+def running_before():  # a thread already running, as Zenoh's receive threads are
+    before["tid"] = threading.get_native_id(); ready.set(); done.wait()
+threading.Thread(target=running_before, daemon=True).start(); ready.wait()
 why = use_realtime_priority(7)
+before["prio"] = os.sched_getparam(before["tid"]).sched_priority
+done.set()
 seen = {}
 t = threading.Thread(target=lambda: seen.update(thread=os.sched_getscheduler(0)))
 t.start(); t.join()
 print(json.dumps({"why": why, "main": os.sched_getscheduler(0), "prio": os.sched_getparam(0).sched_priority,
-                  "thread": seen["thread"],
+                  "thread": seen["thread"], "before": before["prio"],
                   "too_high": use_realtime_priority(10_000)}))
 """
 
 
-def test_a_process_that_asks_runs_fifo_and_so_do_the_threads_it_starts_afterwards() -> None:
+def test_a_process_that_asks_runs_fifo_its_other_threads_one_below() -> None:
     out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=30, check=True)
     got = json.loads(out.stdout)
     assert "refused by the system" in got["too_high"]  # an impossible priority is refused, with the reason
     if PERMITTED:
         assert got["why"] == ""
         assert got["main"] == FIFO and got["prio"] == 7
-        assert got["thread"] == FIFO  # a thread started afterwards (as Zenoh's are)
+        assert got["thread"] == FIFO  # a thread started afterwards
+        # Threads already running (Zenoh's, decoding whatever arrives) one below the caller's loop:
+        # untrusted input cannot keep the loop (the platform's watchdog) from running.
+        assert got["before"] == 6
     else:
         assert "not permitted" in got["why"]
         assert got["main"] == os.SCHED_OTHER

@@ -192,7 +192,9 @@ class CueingService(Core):
                 self.primed = False
                 return self._dt
             if state.frame > self.last_frame + 1:
-                self.counters.add("frames_skipped", state.frame - self.last_frame - 1)
+                skipped = state.frame - self.last_frame - 1
+                # Ten seconds' worth or more at once is no gap but a broken or hostile sender.
+                self.counters.add("frame_jumps" if skipped > 900 else "frames_skipped", 1 if skipped > 900 else skipped)
         if previous is None:
             return self._dt
         dt = state.sim_time - previous.sim_time

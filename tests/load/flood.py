@@ -30,13 +30,14 @@ from drivesim.common.config import is_loopback
 from drivesim.common.messages.base import Struct, encode_reference
 from drivesim.common.topics import TOPICS, Kind
 
-HUGE_TEXT = "x" * 20_000
+HUGE_TEXT = "x" * 20_000  # a few payloads are large; most are small, so the rate stays high
 FLOATS = (1e308, -1e308, 5e-324, -0.0, 1e12, -1e12, 3.0)
 INTS = (2**63 - 1, -(2**63), -1, 0, 2**31)
 
 
-def extreme_value(tp: Any, rng: random.Random, depth: int = 0) -> Any:
-    """A well-typed value for annotation ``tp`` at one of its extremes."""
+def extreme_value(tp: Any, rng: random.Random, depth: int = 0, huge: bool = False) -> Any:
+    """A well-typed value for annotation ``tp`` at one of its extremes (``huge``: long strings,
+    long arrays and big maps too)."""
     if tp is float:
         return rng.choice(FLOATS)
     if tp is int:
@@ -44,40 +45,42 @@ def extreme_value(tp: Any, rng: random.Random, depth: int = 0) -> Any:
     if tp is bool:
         return rng.random() < 0.5
     if tp is str:
-        return rng.choice(("", HUGE_TEXT, "study", "ghost\x00\xff", "../../x"))
+        return rng.choice(("", HUGE_TEXT if huge else "y" * 100, "study", "ghost\x00\xff", "../../x"))
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         return rng.choice(list(tp))
     if isinstance(tp, type) and issubclass(tp, Struct):
-        return extreme_message(tp, rng, depth + 1)
+        return extreme_message(tp, rng, depth + 1, huge)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is tuple:
-        return tuple(extreme_value(a, rng, depth + 1) for a in args)
+        return tuple(extreme_value(a, rng, depth + 1, huge) for a in args)
     if origin is list:
         if depth > 2 or rng.random() < 0.5:
             return []
-        return [extreme_value(args[0], rng, depth + 1)] * rng.choice((1, 1000, 20_000))
+        return [extreme_value(args[0], rng, depth + 1)] * (rng.choice((1000, 20_000)) if huge else rng.randrange(1, 8))
     if origin is dict:
         if rng.random() < 0.5:
             return {}
-        return {f"k{i}": extreme_value(args[1], rng, depth + 1) for i in range(rng.choice((1, 2000)))}
+        size = 2000 if huge else rng.randrange(1, 6)
+        return {f"k{i}": extreme_value(args[1], rng, depth + 1) for i in range(size)}
     if origin in (typing.Union, types.UnionType):
         inner = next(a for a in args if a is not type(None))
-        return None if rng.random() < 0.3 else extreme_value(inner, rng, depth + 1)
+        return None if rng.random() < 0.3 else extreme_value(inner, rng, depth + 1, huge)
     return rng.choice((None, 2**63 - 1, HUGE_TEXT, []))  # JSON value
 
 
-def extreme_message(cls: type[Struct], rng: random.Random, depth: int = 0) -> Struct:
+def extreme_message(cls: type[Struct], rng: random.Random, depth: int = 0, huge: bool = False) -> Struct:
     hints = typing.get_type_hints(cls)
-    return cls(**{f.name: extreme_value(hints[f.name], rng, depth) for f in dataclasses.fields(cls)})
+    return cls(**{f.name: extreme_value(hints[f.name], rng, depth, huge) for f in dataclasses.fields(cls)})
 
 
 def hostile_payloads(cls: type[Struct] | None, rng: random.Random, n: int) -> list[bytes]:
-    """``n`` payloads for a key of type ``cls``: a third malformed, the rest well-typed extremes."""
+    """``n`` payloads for a key of type ``cls``: half malformed, half well-typed extremes (one in
+    twenty of those large)."""
     out: list[bytes] = []
     while len(out) < n:
         kind = rng.randrange(6)
         if kind == 0 or cls is None:
-            out.append(rng.randbytes(rng.randrange(0, 600)))
+            out.append(rng.randbytes(rng.randrange(0, 64)))
         elif kind == 1:
             good = encode_reference(extreme_message(cls, rng))
             out.append(good[: rng.randrange(0, max(1, len(good)))])  # truncated
@@ -86,7 +89,7 @@ def hostile_payloads(cls: type[Struct] | None, rng: random.Random, n: int) -> li
             out.append(msgpack.packb({f: rng.choice(("x", [1, 2], {"a": None}, True)) for f in fields}))
         else:
             try:
-                out.append(encode_reference(extreme_message(cls, rng)))
+                out.append(encode_reference(extreme_message(cls, rng, huge=rng.random() < 0.05)))
             except (OverflowError, ValueError, TypeError):
                 out.append(rng.randbytes(64))
     return out
