@@ -26,6 +26,7 @@ from drivesim.common.messages import (
     RecorderEvent,
     SsqRecord,
     Status,
+    TelemetryPackets,
     VehicleState,
     WheelFeedback,
 )
@@ -142,13 +143,18 @@ TOPICS: tuple[Topic, ...] = (
     ),
     Topic(
         "vehicle_state", "physics/state", VehicleState, Kind.PUB, 90.0, _FRAME, True,
-        ("physics",), ("cueing", "platform", "input", "experiment", "viewer"),
-        "Vehicle state, one per physics frame: the frame clock of the simulator.",
+        ("physics", "telemetry"), ("cueing", "platform", "input", "experiment", "viewer"),
+        "Vehicle state, one per physics frame: the frame clock of the simulator (physics, or a telemetry source).",
     ),
     Topic(
         "physics_events", "physics/events", PhysicsEvent, Kind.PUB, None, _RECORD, True,
-        ("physics",), ("experiment", "viewer"),
+        ("physics", "telemetry"), ("experiment", "viewer"),
         "Lap completed, crash, reset, hold and release.",
+    ),
+    Topic(
+        "telemetry_raw", "telemetry/raw", TelemetryPackets, Kind.PUB, None, _RECORD, True,
+        ("telemetry",), ("recorder",),
+        "A telemetry source's raw datagrams and arrival times (optional), to re-run a session through a newer parser.",
     ),
     Topic(
         "platform_command", "cueing/{instance}/command", PlatformCommand, Kind.PUB, 90.0, _SETPOINT, True,

@@ -18,6 +18,7 @@ SERVICES: dict[str, str] = {
     "recorder": "drivesim.services.recorder.service:RecorderService",
     "experiment": "drivesim.services.experiment.service:ExperimentService",
     "viewer": "drivesim.services.viewer.service:ViewerService",
+    "telemetry": "drivesim.services.telemetry.service:TelemetryService",
 }
 
 

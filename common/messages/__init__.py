@@ -33,6 +33,7 @@ from drivesim.common.messages.system import (
     ParamChange,
     Status,
 )
+from drivesim.common.messages.telemetry import RawPacket, TelemetryPackets
 from drivesim.common.messages.vehicle import (
     Controls,
     GearSelector,
@@ -60,6 +61,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ExperimentState,
     SsqRecord,
     OperatorAction,
+    TelemetryPackets,
 )
 
 
@@ -94,11 +96,13 @@ __all__ = [
     "PlatformMode",
     "PlatformState",
     "Pose",
+    "RawPacket",
     "RecorderEvent",
     "RecorderEventKind",
     "SsqRecord",
     "Status",
     "Struct",
+    "TelemetryPackets",
     "VehicleState",
     "WheelFeedback",
     "build_schema_hash",
