@@ -1,0 +1,202 @@
+"""Each format over real UDP on loopback at its usual rate, into a real `drivesim run telemetry`
+process on a real router; the three formats run at once (one rig each on one router), for
+TELEMETRY_SOAK_S seconds (30 s, the issue's number, by default).
+
+Packets are packed from the specification's tables (tests/telemetry/spec.py). The senders drop
+and reorder some packets on purpose; the published states must be the accepted packets' values
+after the documented conversion, in order, with frame ids 0, 1, 2 … and the losses and late
+packets counted exactly in status."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+
+from drivesim.common.bus import Bus
+from drivesim.common.runtime import wait_until
+from tests.conftest import Rig
+from tests.telemetry import spec
+
+pytestmark = pytest.mark.slow
+
+SOAK_S = float(os.environ.get("TELEMETRY_SOAK_S", "30"))
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Plan:
+    """What one sender sends, and what the test expects the source to publish."""
+
+    name: str
+    rate_hz: float
+    packet: Callable[[int], bytes]  # the k-th motion packet
+    expect: Callable[[bytes], dict[str, Any]]
+    params: list[str]
+    aux: Callable[[int], bytes] | None = None  # beamng: an OutGauge packet after every second motion packet
+    ordered: bool = True  # the format carries a counter or clock (lost and late packets are seen)
+    sent: list[bytes] = field(default_factory=list)
+    expected: list[dict[str, Any]] = field(default_factory=list)
+    lost: int = 0
+    late: int = 0
+
+
+def sequence(n: int, ordered: bool) -> list[int]:
+    """Packet indices in send order: every 50th skipped (lost); every 37th swapped with the next
+    (the earlier one arrives late). Without an order field the sender neither skips nor swaps."""
+    if not ordered:
+        return list(range(n))
+    idx = [k for k in range(n) if k % 50 != 49]
+    for i in range(10, len(idx) - 1, 37):
+        idx[i], idx[i + 1] = idx[i + 1], idx[i]
+    return idx
+
+
+def beamng_packet(k: int) -> bytes:
+    t = k / 100
+    yaw = math.remainder(0.2 * t, 2 * math.pi)
+    return spec.motionsim(
+        (100 + 20 * t, -5 + 3 * t, 0.5), (20 * math.cos(yaw), 20 * math.sin(yaw), 0.1),
+        (math.sin(t), -4 * math.cos(t), 0.2), (0.02 * math.sin(t), -0.01, 0.9997), (0.01, 0.02, yaw),
+        (0.0, 0.0, 0.2), (0.0, 0.0, 0.0),
+    )  # fmt: skip
+
+
+def beamng_outgauge(k: int) -> bytes:
+    return spec.outgauge(2 + (k // 100) % 5, 1000.0 + k, (k % 10) / 10, (k % 7) / 7)
+
+
+def lfs_packet(k: int, opts: int) -> bytes:
+    t = k / 100
+    main = spec.outsim_main((0.0, 0.01, 0.25), (math.remainder(0.25 * t, 2 * math.pi), 0.02, -0.01),
+                            (-3 * math.cos(t), 2.0, 0.1), (-25 * math.sin(0.25 * t), 25 * math.cos(0.25 * t), 0.0),
+                            (50 * t, -20.0, 1.0))  # fmt: skip
+    return spec.outsim_pack2(opts, 10 * k + 1000, main, inputs=(0.5, 0.1 * (k % 3), 0.05, 0.0, 0.0),
+                             gear=3, engine_w=400.0 + k, distance=(k * 0.25, k * 0.5))  # fmt: skip
+
+
+def json_packet(k: int) -> bytes:
+    t = k / 90
+    return spec.json_packet(k, sim_time=t, x=t * 10, y=-t, heading=0.3, vx=25.0 + math.sin(t), vy=0.1,
+                            ax=-5.0 * math.cos(t), ay=2.5, fz=9.81, yaw_rate=0.1, speed=25.0, gear=4,
+                            gear_selector="D", throttle=0.25, brake=0.0, lap=k // 900, on_road=True)  # fmt: skip
+
+
+LFS_OPTS = 0x1FF
+
+
+def plans() -> list[Plan]:
+    return [
+        Plan(
+            "beamng",
+            100.0,
+            beamng_packet,
+            spec.expect_motionsim,
+            ['format="beamng"'],
+            aux=beamng_outgauge,
+            ordered=False,
+        ),
+        Plan(
+            "lfs",
+            100.0,
+            lambda k: lfs_packet(k, LFS_OPTS),
+            lambda d: spec.expect_outsim_pack2(d, LFS_OPTS),
+            ['format="lfs"', f"lfs_opts={LFS_OPTS}"],
+        ),
+        Plan("json", 90.0, json_packet, spec.expect_json, ['format="json"']),
+    ]
+
+
+def send(plan: Plan, port: int, stop: threading.Event) -> None:
+    n = int(SOAK_S * plan.rate_hz)
+    order = sequence(n, plan.ordered)
+    newest = -1
+    outgauge: dict[str, Any] = {}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        period = 1 / plan.rate_hz
+        t0 = time.monotonic()
+        for i, k in enumerate(order):
+            if stop.is_set():
+                return
+            data = plan.packet(k)
+            s.sendto(data, ("127.0.0.1", port))
+            plan.sent.append(data)
+            # The accepted packets, by the rule the issue states: a packet not newer than the newest is dropped.
+            if not plan.ordered or k > newest:
+                plan.lost += max(0, k - newest - 1) if plan.ordered else 0
+                newest = k
+                plan.expected.append({**plan.expect(data), **outgauge})
+            else:
+                plan.late += 1
+            if plan.aux is not None and k % 2 == 1:
+                aux = plan.aux(k)
+                s.sendto(aux, ("127.0.0.1", port))
+                outgauge = spec.expect_outgauge(aux)
+            time.sleep(max(0.0, t0 + (i + 1) * period - time.monotonic()))
+
+
+def status(bus: Bus) -> Any:
+    res = bus.query("status", service="telemetry", instance="main")
+    return res.replies[0][1] if res.replies else None
+
+
+def test_three_formats_over_loopback_match_exactly_with_gap_free_frames(rig: Rig) -> None:
+    runs = []
+    for plan in plans():
+        sub_rig = Rig(f"{rig.name}{plan.name}", rig.router, rig.procs)
+        port = free_udp_port()
+        sets = [*plan.params, f"port={port}", "silence_timeout_s=0.5"]
+        sub_rig.drivesim("run", "telemetry", "--no-realtime", *[a for s in sets for a in ("--set", s)])
+        runs.append((plan, sub_rig, port))
+    buses = [r.client() for _, r, _ in runs]
+    try:
+        for bus in buses:
+            assert wait_until(lambda b=bus: status(b) is not None, 30.0), "the telemetry service did not start"
+        subs = [bus.subscriber("vehicle_state", "queue") for bus in buses]
+        got: list[list[Any]] = [[] for _ in runs]
+
+        def collect() -> bool:
+            for i, sub in enumerate(subs):
+                got[i] += [item.msg for item in sub.drain()]
+            return True
+
+        stop = threading.Event()
+        senders = [threading.Thread(target=send, args=(plan, port, stop), daemon=True) for plan, _, port in runs]
+        for t in senders:
+            t.start()
+        while any(t.is_alive() for t in senders):
+            collect()
+            time.sleep(0.2)
+        for i, (plan, _, _) in enumerate(runs):
+            assert wait_until(lambda i=i, p=plan: collect() and len(got[i]) >= len(p.expected), 10.0), plan.name
+        time.sleep(0.5)  # nothing more may come: a surplus state would be a bug
+        collect()
+        for i, (plan, _, _) in enumerate(runs):
+            states = got[i]
+            assert len(states) == len(plan.expected), (plan.name, len(states), len(plan.expected))
+            assert [s.frame for s in states] == list(range(len(states))), plan.name
+            bad = [(n, m) for n, (s, e) in enumerate(zip(states, plan.expected, strict=True))
+                   if (m := spec.mismatches(s, e))]  # fmt: skip
+            assert bad == [], (plan.name, bad[:3])
+            st = status(buses[i])
+            assert st is not None
+            assert st.counters.get("lost", 0) == plan.lost and st.counters.get("late", 0) == plan.late, plan.name
+            assert st.counters.get("malformed", 0) == 0
+            if plan.ordered:
+                assert plan.lost > 0 and plan.late > 0  # the test did exercise both
+            assert st.detail["source"] == plan.name
+    finally:
+        for bus in buses:
+            bus.close()
