@@ -172,6 +172,22 @@ def test_three_formats_over_loopback_match_exactly_with_gap_free_frames(rig: Rig
                 got[i] += [item.msg for item in sub.drain()]
             return True
 
+        # Warm up: a subscriber declared just now is not yet known to the service's session, and
+        # states published before then never reach it. Send until one arrives, then let the
+        # stream go silent (the service restarts ordering after silence), and count from there.
+        for i, (plan, _, port) in enumerate(runs):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                j = 0
+                while not (collect() and got[i]):
+                    assert j < 200, f"{plan.name}: no state arrived for a warm-up packet"
+                    s.sendto(plan.packet(j), ("127.0.0.1", port))
+                    j += 1
+                    time.sleep(0.1)
+        for bus in buses:
+            assert wait_until(lambda b=bus: not status(b).detail["streaming"], 10.0)
+        base = [status(bus).counters for bus in buses]
+        collect()
+        warm = [len(g) for g in got]
         stop = threading.Event()
         senders = [threading.Thread(target=send, args=(plan, port, stop), daemon=True) for plan, _, port in runs]
         for t in senders:
@@ -184,15 +200,22 @@ def test_three_formats_over_loopback_match_exactly_with_gap_free_frames(rig: Rig
         time.sleep(0.5)  # nothing more may come: a surplus state would be a bug
         collect()
         for i, (plan, _, _) in enumerate(runs):
-            states = got[i]
+            frames = [s.frame for s in got[i]]
+            assert frames == list(range(frames[0], frames[0] + len(frames))), plan.name  # warm-up included
+            states = got[i][warm[i] :]
             assert len(states) == len(plan.expected), (plan.name, len(states), len(plan.expected))
-            assert [s.frame for s in states] == list(range(len(states))), plan.name
             bad = [(n, m) for n, (s, e) in enumerate(zip(states, plan.expected, strict=True))
                    if (m := spec.mismatches(s, e))]  # fmt: skip
             assert bad == [], (plan.name, bad[:3])
             st = status(buses[i])
             assert st is not None
-            assert st.counters.get("lost", 0) == plan.lost and st.counters.get("late", 0) == plan.late, plan.name
+
+            def delta(name: str, i: int = i, st: Any = st) -> int:
+                return int(st.counters.get(name, 0)) - int(base[i].get(name, 0))
+
+            # A sender stalled past silence_timeout_s (a loaded machine) restarts the ordering: say so.
+            assert delta("silences") == 0, f"{plan.name}: the sender stalled for over 0.5 s"
+            assert (delta("lost"), delta("late")) == (plan.lost, plan.late), plan.name
             assert st.counters.get("malformed", 0) == 0
             if plan.ordered:
                 assert plan.lost > 0 and plan.late > 0  # the test did exercise both
