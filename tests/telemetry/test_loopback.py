@@ -214,7 +214,8 @@ def test_three_formats_over_loopback_match_exactly_with_gap_free_frames(rig: Rig
                 return int(st.counters.get(name, 0)) - int(base[i].get(name, 0))
 
             # A sender stalled past silence_timeout_s (a loaded machine) restarts the ordering: say so.
-            assert delta("silences") == 0, f"{plan.name}: the sender stalled for over 0.5 s"
+            # One stream: a 0.5 s stall (sender or service, on a loaded machine) would restart the ordering.
+            assert delta("streams") == 1, f"{plan.name}: the stream restarted during the run"
             assert (delta("lost"), delta("late")) == (plan.lost, plan.late), plan.name
             assert st.counters.get("malformed", 0) == 0
             if plan.ordered:
