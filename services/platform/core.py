@@ -773,13 +773,16 @@ class PlatformCore:
         return None
 
     def _stream_alive_at_next_slot(self, now_ns: int) -> bool:
-        """The watchdog while frames go out: judged for the next write slot, so the first park
-        frame goes out no later than ``watchdog_timeout_s`` after the last valid command."""
+        """The watchdog while frames go out, judged one slot ahead: the frame at the next write
+        slot is a park frame if the slot after it would be past the deadline, so the first park
+        frame goes out no later than ``watchdog_timeout_s`` after the last valid command (the
+        watchdog trips after between that less two frame periods and that less one of silence)."""
         last = self._last_valid_ns
         if last is None:
             return False
-        when = max(now_ns, self._next_frame_ns) if self._emitting else now_ns
-        return when - last <= self._watchdog_ns
+        if not self._emitting:
+            return now_ns - last <= self._watchdog_ns
+        return max(now_ns, self._next_frame_ns) + self._frame_ns - last <= self._watchdog_ns
 
     def _stream_alive(self, now_ns: int) -> bool:
         last = self._last_valid_ns

@@ -6,7 +6,9 @@ internals), allowing exactly the error that rounding to integer counts can intro
 
 from __future__ import annotations
 
+import heapq
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from drivesim.services.platform import smc3
@@ -263,3 +265,66 @@ def real_time_violations(
                     if abs(value) > allowed:
                         out.append((names[order - 1], axis, k, value, caps[order - 1]))
     return out
+
+
+# -- a core stepped as the shell steps it ------------------------------------------------------
+
+DRIVE_CFG = CoreConfig(limits=EnvelopeLimits(frame_period_s=1 / 90))  # as the service sets it at 90 Hz
+DRIVE_TICK_NS = 5 * MS
+PoseFn = Callable[[int], tuple[float, float, float]]
+
+
+class Drive:
+    """A core and an ideal plant stepped as the shell steps them: at each arrival, at its own
+    ticks (with jitter), and at the core's ``next_write_ns`` wake-ups. Records each write's mode."""
+
+    def __init__(self, config: CoreConfig = DRIVE_CFG) -> None:
+        self.core = PlatformCore(config, now_ns=0)
+        self.plant = IdealPlant(self.core)
+        self.seq = 0
+        self.now = 0
+        self.write_modes: list[tuple[Mode, Mode]] = []  # (mode before, mode after) per write
+        self.steps: list[tuple[int, bool, Mode, bool]] = []
+
+    def run(self, arrivals_ns: list[int], pose_fn: PoseFn, end_ns: int, ticks_ns: list[int] | None = None) -> None:
+        ticks = ticks_ns if ticks_ns is not None else list(range(self.now + DRIVE_TICK_NS, end_ns, DRIVE_TICK_NS))
+        events = [(t, 1) for t in arrivals_ns] + [(t, 0) for t in ticks]
+        wake = self.core.next_write_ns()  # a slot pending from the previous run: the shell wakes for it
+        if wake is not None:
+            events.append((max(wake, self.now), 2))
+        heapq.heapify(events)
+        while events:
+            now, kind = heapq.heappop(events)
+            if now < self.now or now >= end_ns:
+                continue
+            cmd = None
+            if kind == 1:
+                self.seq += 1
+                cmd = PoseCommand(self.seq, now, *pose_fn(now))
+            self.step(now, cmd)
+            wake = self.core.next_write_ns()
+            if wake is not None and wake > now:
+                heapq.heappush(events, (wake, 2))
+        self.now = end_ns
+
+    def step(self, now: int, cmd: PoseCommand | None) -> None:
+        self.now = now
+        before = self.core.mode
+        out = self.core.step(now, cmd)
+        self.plant.apply(now, out)
+        wrote = bool(out.serial and smc3.decode_targets(out.serial))
+        if wrote:
+            self.write_modes.append((before, self.core.mode))
+        self.steps.append((now, cmd is not None, self.core.mode, wrote))
+
+    def arm(self, pose_fn: PoseFn) -> None:
+        """A steady 90 Hz second, arm, and follow until ACTIVE."""
+        start = self.now
+        self.run([start + round(k * 1e9 / 90) for k in range(1, 10)], pose_fn, start + 100 * MS)
+        assert self.core.arm(self.now) is None
+        t = self.now
+        deadline = t + 20_000 * MS
+        while self.core.mode is not Mode.ACTIVE and t < deadline:
+            self.run([t + round(k * 1e9 / 90) for k in range(1, 91)], pose_fn, t + 1000 * MS)
+            t = self.now
+        assert self.core.mode is Mode.ACTIVE
