@@ -28,6 +28,7 @@ from drivesim.common.messages import (
     Status,
     VehicleState,
     WheelFeedback,
+    XrFrames,
 )
 
 ROOT = "drivesim"
@@ -184,6 +185,11 @@ TOPICS: tuple[Topic, ...] = (
         "operator_actions", "viewer/actions", OperatorAction, Kind.PUB, None, _RECORD, True,
         ("viewer",), ("recorder",),
         "Each control the operator used in the viewer (arm, park, e-stop, cueing choice, experiment) and its outcome.",
+    ),
+    Topic(
+        "xr_frames", "viewer/xr_frames", XrFrames, Kind.PUB, 30.0, _RECORD, True,
+        ("viewer",), ("recorder",),
+        "The headset's frames: physics frame drawn, its age at display, the seat pose used, compensation setting.",
     ),
     Topic(
         "params", "params/{service}/{instance}", ParamChange, Kind.PUB, None, _RECORD, True,

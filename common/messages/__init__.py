@@ -41,7 +41,7 @@ from drivesim.common.messages.vehicle import (
     VehicleState,
     WheelFeedback,
 )
-from drivesim.common.messages.viewer import OperatorAction
+from drivesim.common.messages.viewer import OperatorAction, XrFrames
 
 # The message types that travel as top-level payloads; their schemas are snapshotted.
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -60,6 +60,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ExperimentState,
     SsqRecord,
     OperatorAction,
+    XrFrames,
 )
 
 
@@ -101,6 +102,7 @@ __all__ = [
     "Struct",
     "VehicleState",
     "WheelFeedback",
+    "XrFrames",
     "build_schema_hash",
     "decode",
     "encode",

@@ -43,18 +43,22 @@ import numpy as np
 from drivesim.common.bus import Bus, Subscriber
 from drivesim.common.config import ConfigError, Params, is_loopback_host, param
 from drivesim.common.messages import (
+    ExperimentPhaseKind,
     ExperimentState,
     Message,
     OperatorAction,
     PhysicsEvent,
+    PhysicsEventKind,
     PlatformEvent,
     PlatformState,
     VehicleState,
+    XrFrames,
 )
 from drivesim.common.runtime import Call, CallResult, ControlError, Core, Inbox, Input, Output
+from drivesim.services.experiment.ssq import ITEMS as SSQ_ITEMS
 from drivesim.services.physics.service import track_for
 from drivesim.services.viewer.access import AccessGuard, load_token, server_tls
-from drivesim.services.viewer.driver import DriverServer, scene_blob
+from drivesim.services.viewer.driver import DriverServer, XrReport, scene_blob
 from drivesim.services.viewer.operator import GRAVITY, OperatorView, Snapshot
 from drivesim.services.viewer.scene import build_track_scene, flatten
 from drivesim.services.viewer.skew import SkewMeter
@@ -76,6 +80,12 @@ class ViewerParams(Params):
     eye: list[float] = param([0.1, 0.37, 1.15], "driver's eye in the car's body frame (x fwd, y left, z up)", unit="m",
                              live=False)  # fmt: skip
     fov_deg: float = param(55.0, "driver view vertical field of view", unit="deg", min=20.0, max=120.0, live=False)
+    xr_compensation: str = param("off", "headset motion compensation: off (tracking moves with the seat, as in the "
+                                 "study) or on (room-fixed tracking: the seat's delivered pose is taken out)",
+                                 choices=("off", "on"), live=False)  # fmt: skip
+    pivot_from_eye: list[float] = param([0.0, 0.0, -0.8], "the platform's rotation centre from the driver's eyes at "
+                                        "the neutral pose, body frame (x fwd, y left, z up); measure it on the rig",
+                                        unit="m", live=False)  # fmt: skip
     platform: str = param("main", "platform instance the controls command", live=False)
     experiment: str = param("main", "experiment instance the controls command", live=False)
     token_file: str = param("", "private file (chmod 600) holding the operator token; empty: a new one per start",
@@ -86,6 +96,8 @@ class ViewerParams(Params):
     def check(self) -> None:
         if len(self.eye) != 3:
             raise ConfigError("eye needs three numbers (x, y, z)", "eye")
+        if len(self.pivot_from_eye) != 3:
+            raise ConfigError("pivot_from_eye needs three numbers (x, y, z)", "pivot_from_eye")
         if not is_loopback_host(self.listen) and not self.tls_certs:
             raise ConfigError(
                 f"{self.listen!r} is beyond loopback: the pages (and their operator token) would cross the network "
@@ -106,6 +118,38 @@ ACTIONS: dict[str, tuple[str, str]] = {
     "experiment_continue": ("experiment", "continue"),
     "experiment_abort": ("experiment", "abort"),
 }
+
+
+class XrTally:
+    """The headset's frames so far, for the operator view and status."""
+
+    def __init__(self, keep: int = 20_000) -> None:
+        self.frames = 0
+        self.drawn = 0
+        self.stale = 0  # drawn a frame older than the newest the page had (must stay 0)
+        self.views: collections.Counter[int] = collections.Counter()
+        self.predicted_ms: collections.deque[float] = collections.deque(maxlen=keep)
+        self.compensation = ""
+        self.last_drawn: dict[int, int] = {}
+
+    def add(self, r: XrReport) -> None:
+        self.frames += 1
+        self.views[r.views] += 1
+        self.compensation = r.compensation
+        if r.drawn >= 0:
+            self.drawn += 1
+            self.stale += r.drawn < r.newest
+            self.predicted_ms.append(r.predicted_ms)
+            self.last_drawn[r.client] = r.drawn
+
+    def summary(self) -> dict[str, Any]:
+        pred = sorted(self.predicted_ms)
+        return {
+            "frames": self.frames, "drawn": self.drawn, "stale": self.stale,
+            "drawn_percent": round(100.0 * self.drawn / self.frames, 2) if self.frames else 0.0,
+            "views_min": min(self.views) if self.views else 0, "views_max": max(self.views) if self.views else 0,
+            "predicted_ms_p50": pred[len(pred) // 2] if pred else 0.0, "compensation": self.compensation,
+        }  # fmt: skip
 
 
 @dataclass
@@ -148,7 +192,10 @@ class ViewerService(Core):
         self.cpu_percent = 0.0
         self._bus: Bus | None = None
         self._frames: tuple[Subscriber[VehicleState], Subscriber[PlatformState]] | None = None
-        self._to_driver: Subscriber[VehicleState] | None = None
+        self._to_driver: list[Subscriber[Any]] = []
+        self.xr = XrTally()
+        self._resets = 0
+        self._study: dict[str, Any] = {}
         self._vehicle: VehicleState | None = None
         self.guard: AccessGuard | None = None
 
@@ -166,7 +213,7 @@ class ViewerService(Core):
         }
 
     def outputs(self) -> dict[str, Output]:
-        return {"actions": Output("operator_actions")}
+        return {"actions": Output("operator_actions"), "xr_frames": Output("xr_frames")}
 
     def attach(self, bus: Bus) -> None:
         # The servers start here so a port already in use fails the start-up with its reason.
@@ -195,11 +242,18 @@ class ViewerService(Core):
             self._frames, self._vehicle, self._platform = None, None, None
             for history in self._plot.values():
                 history.clear()  # a page opened later starts its plots afresh, not across a gap
-        if driver_open and self._to_driver is None:
-            self._to_driver = bus.subscriber("vehicle_state", "latest", on_message=lambda item: driver.offer(item.msg))
-        elif not driver_open and self._to_driver is not None:
-            self._to_driver.close()
-            self._to_driver = None
+        if driver_open and not self._to_driver:
+            # Controls first: the wheel angle rides on the next vehicle state. The seat's delivered
+            # pose goes to the page as it comes (the headset's motion compensation).
+            self._to_driver = [
+                bus.subscriber("controls", "latest", on_message=lambda item: driver.offer_controls(item.msg)),
+                bus.subscriber("platform_state", "latest", on_message=lambda item: driver.offer_seat(item.msg)),
+                bus.subscriber("vehicle_state", "latest", on_message=lambda item: driver.offer(item.msg)),
+            ]
+        elif not driver_open and self._to_driver:
+            for sub in self._to_driver:
+                sub.close()
+            self._to_driver = []
 
     def _start_servers(self) -> None:
         p = self.p
@@ -210,6 +264,8 @@ class ViewerService(Core):
             "fov_deg": p.fov_deg,
             "far": 4 * self.scene.extent,
             "fog_m": 2 * self.scene.extent,
+            "xr_compensation": p.xr_compensation,
+            "pivot_from_eye": list(p.pivot_from_eye),
         }
         tls = server_tls(p.tls_certs) if p.tls_certs else None
         self.guard = AccessGuard(load_token(p.token_file), https=tls is not None, open_reads=is_loopback_host(p.listen))
@@ -310,9 +366,12 @@ class ViewerService(Core):
         if self.driver is not None:
             for rep in self.driver.take_reports():
                 self.skew.add_drawn(rep.frame, rep.drawn_ns)
+            self._take_xr(self.driver.take_xr_reports())
         self.skew.process(wall)
         for item in inbox.queued("physics_events"):
             ev: PhysicsEvent = item.msg
+            if ev.kind is PhysicsEventKind.RESET:
+                self._resets += 1  # the headset fades to black and back
             text = f"{ev.kind.value} at frame {ev.frame}"
             if ev.kind.value == "lap":
                 text += f" (lap {ev.lap}, {ev.lap_time:.1f} s)"
@@ -323,6 +382,7 @@ class ViewerService(Core):
         vehicle = self._vehicle
         exp = inbox.latest("experiment")
         experiment: ExperimentState | None = exp.msg if exp is not None else None
+        self._show_study(experiment)
         if vehicle is not None:
             pl = self._platform
             self._plot["t"].append(vehicle.sim_time)
@@ -347,6 +407,43 @@ class ViewerService(Core):
             )  # fmt: skip
         return self.take_outputs()
 
+    def _take_xr(self, reports: list[XrReport]) -> None:
+        """The headset's frame reports: one recorded message per page per step, the skew's draws."""
+        by_client: dict[int, list[XrReport]] = {}
+        for r in reports:
+            by_client.setdefault(r.client, []).append(r)
+            if r.drawn >= 0 and r.drawn != self.xr.last_drawn.get(r.client):
+                self.skew.add_drawn(r.drawn, r.display_ns)  # a new frame reached the display
+            self.xr.add(r)
+        for cid, rs in by_client.items():
+            last = rs[-1]
+            self._outbox.append(
+                ("xr_frames", XrFrames(
+                    frame=max(r.drawn for r in rs), client=cid, compensation=last.compensation,
+                    pivot_from_eye=list(self.p.pivot_from_eye), frame_rate_hz=last.frame_rate_hz,
+                    xr_frame=[r.xr_frame for r in rs], display_ns=[r.display_ns for r in rs],
+                    drawn=[r.drawn for r in rs], newest=[r.newest for r in rs],
+                    predicted_ms=[r.predicted_ms for r in rs], views=[r.views for r in rs],
+                    seat_frame=[r.seat_frame for r in rs], seat_pitch=[r.seat_pitch for r in rs],
+                    seat_roll=[r.seat_roll for r in rs],
+                ))
+            )  # fmt: skip
+
+    def _show_study(self, experiment: ExperimentState | None) -> None:
+        """What the headset shows of the study: the SSQ item being asked, fades on reset and at the end."""
+        question = ""
+        if experiment is not None and experiment.waiting_for == "ssq" and 1 <= experiment.ssq_item <= len(SSQ_ITEMS):
+            question = SSQ_ITEMS[experiment.ssq_item - 1]
+        done = (ExperimentPhaseKind.FINISHED, ExperimentPhaseKind.ABORTED)
+        ended = experiment is not None and experiment.kind in done
+        study = {
+            "ssq": question, "item": experiment.ssq_item if question and experiment else 0, "items": len(SSQ_ITEMS),
+            "end": ended, "resets": self._resets,
+        }  # fmt: skip
+        if study != self._study and self.driver is not None:
+            self._study = study
+            self.driver.offer_study(study)
+
     def _driver_text(self) -> str:
         s = self.skew.summary()
         clients = self.driver.clients if self.driver is not None else 0
@@ -355,6 +452,13 @@ class ViewerService(Core):
             text += f"  \nvisual − seat skew p50 {s['frames_p50']} frames"
             if "ms_p50" in s:
                 text += f" / {s['ms_p50']:.1f} ms, p99 {s['ms_p99']:.1f} ms"
+        xr = self.xr.summary()
+        if xr["frames"]:
+            text += (
+                f"  \nheadset: {xr['frames']} XR frames, {xr['drawn_percent']:.1f} % drawn, "
+                f"{xr['views_min']}–{xr['views_max']} views, predicted p50 {xr['predicted_ms_p50']:.1f} ms, "
+                f"compensation {xr['compensation']}"
+            )
         return text + f"  \nviewer CPU {self.cpu_percent:.0f} %"
 
     def _measure_cpu(self, now_ns: int) -> None:
@@ -411,6 +515,7 @@ class ViewerService(Core):
             "driver_offered": dr.offered if dr else 0,
             "driver_pages": dr.client_stats() if dr else [],
             "skew": self.skew.summary(),
+            "xr": self.xr.summary(),
             "cpu_percent": round(self.cpu_percent, 1),
             "cueing_instances": sorted(self._cueing),
         }

@@ -1,7 +1,12 @@
-"""Headless Chromium for the viewer tests and the benchmark (Debian's chromium and chromium-driver)."""
+"""Headless Chromium for the viewer tests and the benchmark (Debian's chromium and chromium-driver).
+
+An emulated headset: IWER (npm ``iwer``, installed by .ci/run into ``.node/``) injected into every
+page before its own scripts, so the page's real WebXR code path runs against it. The product
+never loads it: only the tests put it there."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -10,6 +15,14 @@ from pathlib import Path
 from typing import Any
 
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
+REPO = Path(__file__).resolve().parents[2]
+IWER_BUNDLE = Path(os.environ.get("DRIVESIM_IWER") or REPO / ".node/node_modules/iwer/build/iwer.min.js")
+# The emulated Quest 3, in stereo, installed over the browser's own navigator.xr (headless
+# Chromium has one, and IWER 2.5 would otherwise step aside). The device is window.__iwer.
+IWER_SETUP = """
+window.__iwer = new IWER.XRDevice(IWER.metaQuest3, { stereoEnabled: true });
+window.__iwer.installRuntime({ forceInstall: true });
+"""
 FLAGS = (
     "--headless",
     "--no-sandbox",
@@ -32,9 +45,17 @@ def available() -> str:
     return ""
 
 
+def iwer_available() -> str:
+    """'' when the WebXR emulator's bundle is here, else why not."""
+    if not IWER_BUNDLE.is_file():
+        return f"no IWER bundle at {IWER_BUNDLE} (npm install --prefix .node iwer, as .ci/run does)"
+    return ""
+
+
 @contextmanager
-def chromium(width: int = 1280, height: int = 800) -> Iterator[object]:
-    """A fresh headless Chromium (own profile folder, removed afterwards) under Selenium."""
+def chromium(width: int = 1280, height: int = 800, headset: bool = False) -> Iterator[Any]:
+    """A fresh headless Chromium (own profile folder, removed afterwards) under Selenium; with
+    ``headset``, every page gets IWER's emulated Quest 3 before its scripts run."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -46,6 +67,9 @@ def chromium(width: int = 1280, height: int = 800) -> Iterator[object]:
     options.add_argument(f"--window-size={width},{height}")
     driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
     driver.set_page_load_timeout(30)
+    if headset:
+        source = IWER_BUNDLE.read_text() + IWER_SETUP
+        driver.execute_cdp_cmd("Page.addScriptToEvaluateOnNewDocument", {"source": source})
     try:
         yield driver
     finally:
