@@ -53,7 +53,7 @@ def iwer_available() -> str:
 
 
 @contextmanager
-def chromium(width: int = 1280, height: int = 800, headset: bool = False) -> Iterator[Any]:
+def chromium(width: int = 1280, height: int = 800, headset: bool = False) -> Iterator[object]:
     """A fresh headless Chromium (own profile folder, removed afterwards) under Selenium; with
     ``headset``, every page gets IWER's emulated Quest 3 before its scripts run."""
     from selenium import webdriver
