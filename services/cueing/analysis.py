@@ -433,3 +433,46 @@ def side_by_side(results: Mapping[str, Mapping[str, AxisMetrics]], instances: Se
                 {"axis": axis, "metric": metric, "label": label, "values": values, "best": _best(values, sense, metric)}
             )
     return {"instances": list(instances), "rows": rows}
+
+
+def xr_summary(
+    xr_frame: Array, drawn: Array, newest: Array, views: Array, age_ms: Array, seat_frame: Array,
+    compensation: Sequence[str], frame_rate_hz: float,
+) -> dict[str, Any]:  # fmt: skip
+    """The headset's frames of a recording (``viewer/xr_frames``), per page session: how many XR
+    frames were reported and drawn, with how many views, how old the drawn state was at display
+    (how far the page predicted its pose), and the visual–vestibular skew in frames (the seat's
+    newest written frame the page had, minus the frame drawn)."""
+    n = len(xr_frame)
+    ok = drawn >= 0
+    out: dict[str, Any] = {
+        "frames": int(n),
+        "missing": int(_gaps(xr_frame)),  # XR frames with no report (the counter skipped them)
+        "drawn": int(np.sum(ok)),
+        "drawn_percent": round(100.0 * float(np.mean(ok)), 2) if n else 0.0,
+        "stereo_percent": round(100.0 * float(np.mean(views[ok] >= 2)), 2) if np.any(ok) else 0.0,
+        "older_than_newest": int(np.sum(drawn[ok] < newest[ok])),
+        "compensation": sorted(set(compensation)),
+        "frame_rate_hz": frame_rate_hz,
+    }
+    if np.any(ok):
+        age = age_ms[ok]
+        out.update(age_ms_p50=_q(age, 50), age_ms_p99=_q(age, 99), age_ms_max=round(float(age.max()), 2))
+        seat = seat_frame[ok] >= 0
+        if np.any(seat):
+            skew = (seat_frame[ok] - drawn[ok])[seat]
+            out.update(skew_frames_p50=_q(skew, 50), skew_frames_p99=_q(skew, 99))
+    return out
+
+
+def _q(x: Array, q: float) -> float:
+    return round(float(np.percentile(x, q)), 2)
+
+
+def _gaps(counter: Array) -> int:
+    """Values missing from runs of a counter that restarts at 0 with each session."""
+    missing = 0
+    for run in np.split(counter, np.flatnonzero(np.diff(counter) < 0) + 1):
+        if len(run):
+            missing += int(run.max() - run.min() + 1 - len(np.unique(run)))
+    return missing

@@ -26,7 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from drivesim.common.messages import DecodeError, PlatformCommand, PlatformMode, PlatformState, VehicleState, decode
+from drivesim.common.messages import (
+    DecodeError,
+    PlatformCommand,
+    PlatformMode,
+    PlatformState,
+    VehicleState,
+    XrFrames,
+    decode,
+)
 from drivesim.common.topics import topic
 from drivesim.services.cueing.analysis import (
     AXES,
@@ -42,6 +50,7 @@ from drivesim.services.cueing.analysis import (
     references_deg,
     runs,
     side_by_side,
+    xr_summary,
 )
 
 DELIVERED = "delivered"
@@ -81,6 +90,7 @@ class Recording:
     commands: dict[str, _Series] = field(default_factory=dict)  # instance → pitch, roll, yaw, frame
     algorithms: dict[str, str] = field(default_factory=dict)  # instance → algorithm
     followed: set[str] = field(default_factory=set)  # platform active_source values while ACTIVE
+    xr: list[XrFrames] = field(default_factory=list)  # the headset's frame reports (viewer/xr_frames)
     undecodable: int = 0
     session: dict[str, str] = field(default_factory=dict)
 
@@ -99,10 +109,12 @@ def read_recording(path: Path, progress: bool = False) -> Recording:
     command_topic = topic("platform_command")
     for _schema, channel, message in _messages(rec.path, "analyze", progress):
         name = channel.metadata.get("drivesim.topic", "")
-        if name not in ("vehicle_state", "platform_state", "platform_command"):
+        if name not in ("vehicle_state", "platform_state", "platform_command", "xr_frames"):
             continue
         try:
-            if name == "vehicle_state":
+            if name == "xr_frames":
+                rec.xr.append(decode(XrFrames, message.data))
+            elif name == "vehicle_state":
                 vs = decode(VehicleState, message.data)
                 rec.vehicle.add(
                     _stamp(vs.stamp_ns, message.log_time),
@@ -234,6 +246,46 @@ def _events(m: AxisMetrics, cls: str) -> str:
     return "n/a" if ev is None else f"{ev.events} ({ev.seconds:.1f} s)"
 
 
+def headset_summary(rec: Recording) -> dict[str, Any] | None:
+    """The XR frame reports of the recording, summarised (None when no headset was used)."""
+    if not rec.xr:
+        return None
+
+    def cat(attr: str) -> Array:
+        return np.concatenate([np.asarray(getattr(m, attr), dtype=float) for m in rec.xr])
+
+    rec.xr.sort(key=lambda m: (m.client, m.stamp_ns))  # each page's counter in one run
+    comp = [m.compensation for m in rec.xr for _ in m.xr_frame]
+    rates = [m.frame_rate_hz for m in rec.xr if m.frame_rate_hz > 0]
+    return xr_summary(
+        cat("xr_frame"), cat("drawn"), cat("newest"), cat("views"), cat("predicted_ms"), cat("seat_frame"), comp,
+        max(rates) if rates else 0.0,
+    )  # fmt: skip
+
+
+def headset_lines(xr: dict[str, Any] | None) -> list[str]:
+    if xr is None:
+        return []
+    lines = [
+        "## Headset (viewer/xr_frames)",
+        "",
+        f"- XR frames reported: {xr['frames']} ({xr['missing']} missing), drawn: {xr['drawn_percent']} %, "
+        f"both eyes: {xr['stereo_percent']} % of drawn, drawn older than the newest state: {xr['older_than_newest']}",
+        f"- Motion compensation: {', '.join(xr['compensation'])}; frame rate asked: {xr['frame_rate_hz']:g} Hz",
+    ]
+    if "age_ms_p50" in xr:
+        lines.append(
+            f"- Drawn state's age at display (the pose predicted over it): p50 {xr['age_ms_p50']} ms, "
+            f"p99 {xr['age_ms_p99']} ms, max {xr['age_ms_max']} ms"
+        )
+    if "skew_frames_p50" in xr:
+        lines.append(
+            f"- Visual − seat skew (seat's newest frame − frame drawn): p50 {xr['skew_frames_p50']}, "
+            f"p99 {xr['skew_frames_p99']} frames"
+        )
+    return [*lines, ""]
+
+
 def render_report(
     rec: Recording,
     s: Signals,
@@ -314,6 +366,7 @@ def render_report(
             cells = " | ".join(_num(row["values"][i], digits) if row["values"][i] is not None else "n/a" for i in inst)
             lines.append(f"| {row['axis']} | {row['label']} | {cells} | {row['best']} |")
         lines.append("")
+    lines += headset_lines(headset_summary(rec))
     lines += ["## Figures", ""]
     lines += [f"![{name}]({name})" for name in figures]
     lines.append("")
@@ -495,6 +548,7 @@ def run_analysis(
         "side_by_side": side,
         "figures": figures,
         "undecodable": rec.undecodable,
+        "headset": headset_summary(rec),
     }
     (out / METRICS).write_text(json.dumps(_clean(doc), indent=2, ensure_ascii=False))
     doc["_results"] = results
@@ -558,5 +612,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     print(terminal_table(doc["_results"]))
     if doc["side_by_side"] is not None:
         print(f"side by side: {', '.join(doc['side_by_side']['instances'])}")
+    if doc["headset"] is not None:
+        print("\n".join(headset_lines(doc["headset"])[2:]).rstrip())
     print(f"report {out / REPORT}\nmetrics {out / METRICS}\nfigures {', '.join(doc['figures'])}")
     return 0

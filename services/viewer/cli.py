@@ -13,6 +13,12 @@ must trust the rig's ``ca.pem``.
 For a monitor in front of the seat, open the driver view full-screen, e.g.
 ``chromium --kiosk http://127.0.0.1:8081/driver`` (or press F in the page); on loopback it
 needs no token (it has no controls).
+
+For a headset, open the same driver view in a WebXR browser and press *Enter VR*: a tethered
+headset through the rig PC's browser on ``localhost`` (or a standalone headset on USB with
+``adb reverse tcp:8081 tcp:8081``), or a standalone headset's browser over the lab network with
+``--https`` (the address with the token; the headset must trust the rig's ``ca.pem``). See
+docs/renderer-contract.md, "The driver view in a headset".
 """
 
 from __future__ import annotations
@@ -22,6 +28,17 @@ import threading
 import webbrowser
 from collections.abc import Callable
 from typing import Any
+
+
+def headset_hint(driver_url: str) -> str:
+    """Which address a headset opens: WebXR needs a secure context (HTTPS, or plain HTTP on loopback)."""
+    if driver_url.startswith("https://"):
+        return f"open {driver_url} in the headset's browser (it must trust the rig's ca.pem), press Enter VR"
+    port = driver_url.split("://", 1)[-1].split("/", 1)[0].rpartition(":")[2]
+    return (
+        f"a browser on this PC with a tethered headset, or a standalone one on USB after "
+        f"'adb reverse tcp:{port} tcp:{port}': open http://localhost:{port}/driver, press Enter VR"
+    )
 
 
 def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -77,6 +94,7 @@ def cmd_view(args: argparse.Namespace) -> int:
             urls = core.control("urls", {}, 0)  # with the operator token: anyone with it may command
             print(f"operator view: {urls['operator_url']}", flush=True)
             print(f"driver view:   {urls['driver_url']}", flush=True)
+            print(f"headset:       {headset_hint(urls['driver_url'])}", flush=True)
             if args.open:
                 threading.Thread(target=webbrowser.open, args=(urls["operator_url"],), daemon=True).start()
 

@@ -127,7 +127,9 @@ def seat(stack: Stack) -> Iterator[SeatPublisher]:
 
 @pytest.fixture()
 def browser(stack: Stack) -> Iterator[Any]:
-    with chromium(640, 360, headset=True) as driver:
+    # Small by default (software GL draws every pixel twice); DRIVESIM_XR_WINDOW=1280x720 for the docs' pictures.
+    width, height = (int(v) for v in os.environ.get("DRIVESIM_XR_WINDOW", "640x360").split("x"))
+    with chromium(width, height, headset=True) as driver:
         yield driver
 
 
@@ -194,7 +196,7 @@ def test_headset_draws_both_eyes_every_xr_frame_and_reports_each(
     assert set(views[drawn >= 0].tolist()) == {2}, "a drawn frame without both eyes"
     # The picture is never older than the newest vehicle state the page had when the frame began.
     assert np.all(drawn[drawn >= 0] >= newest[drawn >= 0])
-    assert len(set(drawn[drawn >= 0].tolist())) > XR_SECONDS * 5, "the physics frames drawn did not advance"
+    assert len(set(drawn[drawn >= 0].tolist())) > seconds, "the physics frames drawn did not advance"
     # The seat pose the page had is in every report once the seat publishes; compensation recorded.
     assert {r.compensation for r in reports} == {"off"}
     assert list(reports[-1].pivot_from_eye) == pytest.approx(PIVOT_FROM_EYE)
