@@ -15,7 +15,8 @@ cost before any simulation, algorithm or serial write.
 
 ``--viewer`` runs the chain again per rate with the viewer service running and no page open
 (what the embedded default does when nobody looks), and with its driver and operator pages
-open in headless Chromium on the same two cores (software WebGL: the worst case, not a rig's).
+open in headless Chromium on the same two cores (software WebGL: the worst case, not a rig's);
+mode ``xr``: the driver page alone, in IWER's emulated headset, in VR (both eyes every XR frame).
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ VIEWER_MODES = {
     "none": "no viewer",
     "service": "viewer running, no page open",
     "pages": "viewer + driver and operator pages in headless Chromium",
+    "xr": "viewer + the driver page in an emulated headset (IWER, immersive-vr, both eyes)",
 }
 
 
@@ -86,8 +88,8 @@ def chain_run(cfg: RigConfig, args: list[str], rate: float, seconds: float, view
             ctl = bus.publisher("controls")
             if not wait_for(lambda: ps.received > 0 and vs.received > 0, 30):
                 raise RuntimeError("the chain did not start")
-            if viewer == "pages":
-                _open_pages(bus, pages)  # before arming: Chromium's start alone can stall the chain
+            if viewer in ("pages", "xr"):
+                _open_pages(bus, pages, xr=viewer == "xr")  # before arming: Chromium's start alone can stall the chain
 
             arm_until_active(bus, 40.0, tick=lambda: ctl.put(CONTROLS))
             # Measure with raw subscriptions, decoded after the run: the instrument must not
@@ -226,11 +228,12 @@ def idle_cost(rate: float, samples: int = 400) -> tuple[float, float]:
     return summary(warm)[0], summary(idle)[0]
 
 
-def _open_pages(bus: Bus, pages: contextlib.ExitStack) -> None:
-    """Open the driver view and the operator view in headless Chromium, drawing."""
-    from tests.viewer.browser import available, chromium
+def _open_pages(bus: Bus, pages: contextlib.ExitStack, xr: bool = False) -> None:
+    """Open the driver view and the operator view in headless Chromium, drawing; with ``xr``,
+    only the driver view, in IWER's emulated headset, in VR (its own button)."""
+    from tests.viewer.browser import available, chromium, iwer_available
 
-    if why := available():
+    if why := available() or (iwer_available() if xr else ""):
         raise RuntimeError(f"--viewer needs headless Chromium: {why}")
 
     def urls() -> dict[str, Any] | None:
@@ -242,10 +245,15 @@ def _open_pages(bus: Bus, pages: contextlib.ExitStack) -> None:
     from tests.viewer.browser import viewer_urls
 
     detail = viewer_urls(bus)  # with the operator token (status shows the addresses without it)
-    browser: Any = pages.enter_context(chromium(1280, 720))
+    browser: Any = pages.enter_context(chromium(1280, 720, headset=xr))
     browser.get(detail["driver_url"])
     if not wait_for(lambda: browser.execute_script("return window.drivesim.lastDrawn") >= 0, 60):
         raise RuntimeError("the driver view drew nothing")
+    if xr:
+        browser.find_element("id", "vr").click()
+        if not wait_for(lambda: browser.execute_script("return window.drivesim.xr.drawnFrames") > 3, 60):
+            raise RuntimeError("the driver view did not draw in VR")
+        return
     browser.execute_script(f"window.open('{detail['operator_url']}')")
 
 
@@ -294,7 +302,8 @@ def main() -> None:
         default="",
         metavar="MODES",
         help="run the chain once per mode, in order: none (no viewer), service (viewer running, no page "
-        "open), pages (its driver and operator pages open in headless Chromium); default when given "
+        "open), pages (its driver and operator pages open in headless Chromium), xr (the driver page in an "
+        "emulated headset, in VR); default when given "
         "alone: none,service,pages. Repeat modes (none,service,none,service) to see the run-to-run spread",
     )
     opts = parser.parse_args()
