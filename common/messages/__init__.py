@@ -42,7 +42,7 @@ from drivesim.common.messages.vehicle import (
     VehicleState,
     WheelFeedback,
 )
-from drivesim.common.messages.viewer import OperatorAction
+from drivesim.common.messages.viewer import OperatorAction, XrFrames
 
 # The message types that travel as top-level payloads; their schemas are snapshotted.
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -62,6 +62,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     SsqRecord,
     OperatorAction,
     TelemetryPackets,
+    XrFrames,
 )
 
 
@@ -105,6 +106,7 @@ __all__ = [
     "TelemetryPackets",
     "VehicleState",
     "WheelFeedback",
+    "XrFrames",
     "build_schema_hash",
     "decode",
     "encode",
