@@ -895,6 +895,8 @@ class PlatformCore:
         if fb.outliers:
             fb.last_ns = None  # the jump was real: start the filter again where the seat is
         fb.outliers = 0
+        if fb.last_ns is not None and now_ns - fb.last_ns > 2.5 * self.config.feedback_poll_period_s * NS_PER_S:
+            fb.stall_since_ns = None  # not watched for a while (a starved loop): judge afresh from here
         fb.update(now_ns, counts)
         fb.reading = counts
         fb.firmware_target = reply.target_counts

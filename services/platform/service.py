@@ -784,6 +784,7 @@ class PlatformService(Core):
         core = self.core
         return {
             "mode": core.mode.value if core else "starting",
+            "reason": core.last_reason.value if core else "",
             "active": self.active,
             "term": self.term,
             "standby": self.p.standby,

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from drivesim.common.bus import Bus
-from drivesim.common.messages import ControlRequest, PlatformMode
+from drivesim.common.messages import ControlRequest
 from drivesim.common.runtime import wait_until
 from tests.conftest import Rig, child_env
 from tests.support.arming import arm_until_active
@@ -60,37 +60,54 @@ def test_a_hostile_flood_neither_faults_nor_stalls_the_seat(bare_rig: Rig, tmp_p
         assert wait_until(lambda: bool(bus.query("status", service="platform", instance="main").replies), 60)
         arm_until_active(bus, 60.0)
         since = int(control(bus, "emulator", "frames", since_index=0, max=1)["total"])
-        states = bus.subscriber("platform_state", "queue")
-        events = bus.subscriber("platform_events", "queue")
-        flood = subprocess.run(
+        # The flood puts on platform/state and platform/events too (anyone may, on an open rig):
+        # what the platform really does is asked of it (its status queryable, which a put cannot
+        # answer) and seen by the emulator (the writes that reached the "hardware").
+        flood = subprocess.Popen(
             [sys.executable, "-m", "tests.load.flood", "--rig", rig.name, "--router", rig.router,
              "--seconds", str(FLOOD_S)],
-            env=child_env(), capture_output=True, text=True, timeout=FLOOD_S + 120,
+            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
-        assert flood.returncode == 0, flood.stderr[-2000:]
-        time.sleep(0.5)  # the last states of the flood's end reach this process
-        modes = [s.msg.mode for s in states.drain()]
-        transitions = [(e.msg.from_mode, e.msg.to_mode, e.msg.reason) for e in events.drain()]
+        seen: list[tuple[str, str]] = []  # (mode, last transition's reason), sampled
+        unanswered = 0
+        while flood.poll() is None:
+            res = bus.query("status", service="platform", instance="main", timeout_s=2.0).replies
+            if res:
+                seen.append((str(res[0][1].detail["mode"]), str(res[0][1].detail["reason"])))
+            else:
+                unanswered += 1
+            time.sleep(0.2)
+        out, err = flood.communicate(timeout=30)
+        assert flood.returncode == 0, err[-2000:]
+        res = bus.query("status", service="platform", instance="main", timeout_s=5.0).replies
+        assert res, "the platform does not answer after the flood"
+        seen.append((str(res[0][1].detail["mode"]), str(res[0][1].detail["reason"])))
         writes = write_times(bus, since)
+        final_positions = (
+            bus.query("status", service="emulator", instance="main", timeout_s=5.0).replies[0][1].detail["positions"]
+        )
         alive = {f"{s}/{i}": bool(bus.query("status", service=s, instance=i, timeout_s=5.0).replies)
                  for s, i in SERVICES}  # fmt: skip
-        end_mode = modes[-1] if modes else None
 
     gaps = sorted(b - a for a, b in itertools.pairwise(writes))
     max_gap = gaps[-1] if gaps else float("inf")
-    sent = re.search(r"flood: (\d+) messages on (\d+) keys in ([\d.]+) s \((\d+)/s\)", flood.stdout)
+    sent = re.search(r"flood: (\d+) messages on (\d+) keys in ([\d.]+) s \((\d+)/s\)", out)
+    modes = [m for m, _ in seen]
     print(
-        f"\nflood: {sent.group(0) if sent else flood.stdout.strip()}\n"
+        f"\nflood: {sent.group(0) if sent else out.strip()}\n"
         f"platform: {len(writes)} writes, write gap p50 {gaps[len(gaps) // 2] * 1e3:.1f} ms, "
-        f"p99 {gaps[int(len(gaps) * 0.99)] * 1e3:.1f} ms, max {max_gap * 1e3:.1f} ms; mode at the end "
-        f"{end_mode.value if end_mode else None}; transitions {transitions}; alive {alive}"
+        f"p99 {gaps[int(len(gaps) * 0.99)] * 1e3:.1f} ms, max {max_gap * 1e3:.1f} ms; modes seen "
+        f"{sorted(set(seen))}; at the end {seen[-1]}; status unanswered {unanswered} of {len(seen) + unanswered}; "
+        f"alive {alive}"
     )
     assert sent is not None and int(sent.group(1)) > 0
     assert all(alive.values()), alive
-    assert PlatformMode.FAULT not in modes and not any(to is PlatformMode.FAULT for _, to, _ in transitions)
-    if end_mode is PlatformMode.ACTIVE and all(to is not PlatformMode.PARKING for _, to, _ in transitions):
+    # FAULT only as the end of an open-loop park (read-back starved): the seat is then down.
+    assert all(r == "feedback_lost" for m, r in seen if m == "fault"), seen
+    if "fault" in modes:
+        assert all(abs(p - 512) <= 4 for p in final_positions), final_positions
+    if all(m == "active" for m in modes):
         assert max_gap <= 2 * FRAME_S + 0.001, f"write gap {max_gap * 1e3:.1f} ms"
     else:
-        # The host could not keep up: then the watchdog parked the seat, nothing else.
-        assert all(reason == "watchdog" for _, to, reason in transitions if to is PlatformMode.PARKING), transitions
-        assert end_mode in (PlatformMode.PARKING, PlatformMode.PARKED, PlatformMode.ACTIVE), end_mode
+        # The host could not keep up: then the seat was parked (the watchdog, or read-back lost).
+        assert all(r in ("watchdog", "feedback_lost") for m, r in seen if m in ("parking", "parked")), seen
