@@ -247,6 +247,12 @@ class PlatformService(Core):
 
     def start(self, now_ns: int) -> list[tuple[str, Message]]:
         self.core = PlatformCore(self.config, now_ns)
+        lim = self.config.limits
+        log.info(
+            "envelope limits %s (pitch %g..%g°, roll ±%g°, yaw ±%g°, %g°/s, %g°/s², %g°/s³)", lim.fingerprint(),
+            lim.pitch_min_deg, lim.pitch_max_deg, lim.roll_max_deg, lim.yaw_max_deg, lim.rate_max_deg_s,
+            lim.accel_max_deg_s2, lim.jerk_max_deg_s3,
+        )  # fmt: skip
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGUSR1, lambda *_: self._estop_requested.set())
         self.core.link_ok = False

@@ -109,14 +109,16 @@ def test_every_thread_of_the_emulator_process_runs_fifo_at_its_priority(rig: Rig
         assert wait_until(lambda: ("emulator", "main") in set(bus.alive(0.5)), 20.0)
 
     def all_fifo_at_priority() -> bool:
+        # The shell's loop at the service's priority, every other thread (the firmware's, started
+        # in start(), and Zenoh's) one below it: still above the platform's 12, as hardware is.
         tids = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
-        return all(
-            os.sched_getscheduler(t) == os.SCHED_FIFO
-            and os.sched_getparam(t).sched_priority == EmulatorService.realtime_priority
-            for t in tids
+        prios = sorted(os.sched_getparam(t).sched_priority for t in tids)
+        return all(os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids) and (
+            prios[-1] == EmulatorService.realtime_priority
+            and prios[0] == EmulatorService.realtime_priority - 1
+            and prios[0] > PlatformService.realtime_priority
         )
 
-    # Every thread, so the firmware's too: it was started in start(), before the shell went real-time.
     assert wait_until(all_fifo_at_priority, 10.0)
 
 

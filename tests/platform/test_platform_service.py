@@ -102,6 +102,12 @@ def _answers(bus: Bus) -> bool:
     return bool(bus.query("status", service="platform", instance="main").replies)
 
 
+def emulator_detail(bus: Bus) -> dict:
+    res = bus.query("status", service="emulator", instance="main")
+    assert res.replies, "the emulator did not answer status"
+    return dict(res.replies[0][1].detail)
+
+
 def emulator_targets(bus: Bus) -> int:
     res = bus.query("status", service="emulator", instance="main")
     return int(res.replies[0][1].detail["target_frames"])
@@ -141,16 +147,31 @@ def test_unplug_faults_within_50_ms_and_replug_needs_rearm(stack: tuple[Rig, Bus
     state = bus.subscriber("platform_state", "latest")
     # The port is back, but reopening it would reset a stock SMC3 (drive to mid-travel): the
     # platform never does that by itself. Commands keep coming: none of them may move the seat.
+    time.sleep(0.3)  # what the emulator still had of the writes before the unplug is counted first
     before = emulator_targets(bus)
     time.sleep(1.5)
     assert platform_detail(bus)["port_opens"] == opens and not platform_detail(bus)["link_ok"]
     assert emulator_targets(bus) == before
     refused = control(bus, "platform", "reconnect")
     assert not refused.ok and "mid-travel" in refused.error  # it says what the seat will do
+    held = emulator_detail(bus)["positions"]
     assert control(bus, "platform", "reconnect", confirm=True).ok
     assert wait_until(lambda: (s := state.latest()) is not None and s.msg.link_ok, 10.0)
-    time.sleep(1.0)  # commands keep coming for a second: none of them may move the seat
-    assert emulator_targets(bus) == before
+    # Commands keep coming: none of them may move the seat. The open reset the controller: wait
+    # out its bootloader (1 s), then give the hold the time a seat needs to settle.
+    assert wait_until(lambda: not emulator_detail(bus)["in_bootloader"], 5.0)
+    time.sleep(1.0)
+    # The open reset the controller (the unplug dropped DTR): it drove towards mid-travel until the
+    # platform held it where it was measured. Nothing else: the firmware holds where the seat is.
+    detail = emulator_detail(bus)
+    assert detail["resets"] >= 1
+    for was, now, target in zip(held, detail["positions"], detail["targets"], strict=True):
+        assert abs(now - was) <= 30 and abs(target - now) <= 4, (
+            held,
+            detail["positions"],
+            detail["targets"],
+        )  # 8-bit read-back
+    before = emulator_targets(bus)
     assert control(bus, "platform", "arm").ok is False  # fault latched: reset first
     assert wait_until(lambda: control(bus, "platform", "reset").ok, 5.0)
     arm_and_wait_active(bus)
