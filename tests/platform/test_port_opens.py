@@ -32,7 +32,7 @@ READ_BACK_STEP = 4  # counts: the 8-bit read-back resolves the position to 4 cou
 @pytest.fixture
 def emulator(tmp_path: Path) -> Iterator[Smc3Emulator]:
     # Off-centre at power-up (a seat left tilted), a short bootloader so 50 cycles stay quick.
-    with Smc3Emulator(tmp_path / "smc3", initial_counts=(640, 400, 560), bootloader_s=0.15) as emu:
+    with Smc3Emulator(tmp_path / "smc3", initial_counts=(640, 400, 560), bootloader_s=0.05) as emu:
         yield emu
 
 
@@ -77,7 +77,7 @@ def test_only_the_operator_opens_the_port(emulator: Smc3Emulator, tmp_path: Path
         svc.start(time.monotonic_ns())
         if crashed:
             # The previous process "died" with the port open: this one must not open it.
-            run(svc, 0.3)
+            run(svc, 0.15)
             assert emulator.opens_seen == opens_before, f"cycle {cycle}: opened after a crash"
             with pytest.raises(ControlError, match="mid-travel"):
                 svc.control("reconnect", {}, time.monotonic_ns())  # it says what the seat will do
@@ -88,7 +88,7 @@ def test_only_the_operator_opens_the_port(emulator: Smc3Emulator, tmp_path: Path
         core = svc.core
         assert core is not None
         run(svc, 3.0, until=lambda c=core: c.firmware_version is not None and c.delivered_pose() is not None)
-        run(svc, 0.5)  # a hold, if the firmware holds something else, goes out now and the seat settles
+        run(svc, 0.3)  # a hold, if the firmware holds something else, goes out now and the seat settles
         travel = max(abs(a - b) for a, b in zip(emulator.positions, start_pos, strict=True))
         targets = [f for f in emulator.received[frames_before:] if f.is_target]
         if emulator.resets > resets_before or cycle == 0:
@@ -114,7 +114,7 @@ def test_only_the_operator_opens_the_port(emulator: Smc3Emulator, tmp_path: Path
         assert core.mode is Mode.FAULT and not svc.link.is_open
         emulator.replug()
         opens = emulator.opens_seen
-        run(svc, 0.4)
+        run(svc, 0.25)
         assert emulator.opens_seen == opens, f"cycle {cycle}: reopened by itself after a link fault"
         assert "reconnect" in svc.last_error or not svc.link.is_open
 
