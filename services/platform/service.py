@@ -5,11 +5,11 @@ It follows one cueing instance at a time (``active``). Commands from every insta
 to the incoming one) reaches the safety core, which limits it and turns it into SMC3 bytes that
 are written at once. The core's own watchdog parks the seat when commands stop.
 
-Every frame of the followed instance is written, in frame order: the last few commands of each
-instance are kept, and the oldest frame the seat has not had yet is handed to the core as soon
-as the core may write again (writes are at least one envelope frame period apart, so a command
-that came too soon after the previous write waits a few milliseconds for its slot instead of
-being overwritten by the next one). A frame older than the gate's ``command_max_age_s`` when
+Every frame of the followed instance is written, in frame order, while one arrives per write
+slot: the last few commands of each instance are kept, and the frame the seat has not had yet is
+handed to the core at the next slot (the core writes on its own grid, one frame per physics
+period); when more than one waits (a burst after a stall), the newest goes out and the older are
+superseded, so no backlog of latency builds up. A frame older than the gate's ``command_max_age_s`` when
 its slot comes is skipped (counter ``frames_stale``): the gate would refuse it.
 ``command_frame`` in the state is the frame whose command the targets written in that step
 came from (-1 when no targets were written, or they were not from a command).
@@ -83,7 +83,11 @@ OPEN_WARNING = (
 # such message would otherwise make every later real frame look old (10 s of frames at 90 Hz).
 MAX_FRAME_JUMP = 900
 MAX_SOURCES = 16  # cueing instances tracked at once: a flood of made-up names must not grow the table
-MAX_BACKLOG = 4  # unwritten frames of the followed instance before the newest jumps the queue
+# Unwritten frames of the followed instance before the newest jumps the queue. The core writes one
+# frame per slot, slots come at the frame rate: a backlog never drains by itself, and each frame
+# of it is a frame period of latency, so after a burst (a stall upstream) the seat goes straight
+# to the newest frame (counted as frames_superseded).
+MAX_BACKLOG = 1
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
 # What an operator reads after "arm refused: ...": the cause and what to do.
