@@ -26,20 +26,20 @@ import json
 import logging
 import ssl
 import struct
-import threading
 import time
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
 import numpy as np
-from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from drivesim.common.messages import Controls, PlatformState, VehicleState
 from drivesim.services.viewer.access import AccessGuard
+from drivesim.services.viewer.serving import ThreadedServer
 
 log = logging.getLogger("drivesim.viewer.driver")
 
@@ -130,23 +130,19 @@ class _Client:
         self.pending: set[str] = set()  # kinds of message with a newer one to send
 
 
-class DriverServer:
+class DriverServer(ThreadedServer):
+    thread_name = "viewer-driver"
+    what = "the driver view"
+
     def __init__(
         self, host: str, port: int, scene: bytes, config: dict[str, Any], guard: AccessGuard,
         tls: ssl.SSLContext | None = None,
     ) -> None:  # fmt: skip
-        self.host = host
+        super().__init__(host, port)
         self._guard = guard
         self._tls = tls
-        self.requested_port = port
-        self.port = 0
         self._scene = scene
         self._page = self._load_page(config)
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._server: Server | None = None
-        self._thread: threading.Thread | None = None
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
         self._clients: dict[int, _Client] = {}
         self._next_id = 0
         self._latest: dict[str, str] = {}  # kind ("vehicle", "seat", "study") -> newest message
@@ -164,25 +160,6 @@ class DriverServer:
 
     # ------------------------------------------------------------ lifecycle
 
-    def start(self, timeout_s: float = 10.0) -> None:
-        self._thread = threading.Thread(target=self._run, name="viewer-driver", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout_s):
-            raise RuntimeError("the driver view server did not start")
-        if self._error is not None:
-            raise RuntimeError(f"the driver view cannot listen on {self.host}:{self.requested_port}: {self._error}")
-
-    def _run(self) -> None:
-        loop = asyncio.new_event_loop()
-        self._loop = loop
-        try:
-            loop.run_until_complete(self._serve())
-        except BaseException as exc:  # the error reaches start() through _error
-            self._error = exc
-            self._ready.set()
-        finally:
-            loop.close()
-
     async def _serve(self) -> None:
         self._stopped = asyncio.Event()
         async with serve(
@@ -193,14 +170,6 @@ class DriverServer:
             self.port = int(next(iter(server.sockets)).getsockname()[1])
             self._ready.set()
             await self._stopped.wait()
-
-    def stop(self) -> None:
-        loop = self._loop
-        if loop is not None and not loop.is_closed():
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._stopped.set)
-        if self._thread is not None:
-            self._thread.join(5.0)
 
     @property
     def url(self) -> str:

@@ -16,17 +16,17 @@ import contextlib
 import http.client
 import logging
 import ssl
-import threading
 from collections.abc import Sequence
 
 from websockets.asyncio.client import ClientConnection, connect
-from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from websockets.http11 import Request, Response
 from websockets.typing import Subprotocol
 
 from drivesim.services.viewer.access import AccessGuard
+from drivesim.services.viewer.serving import ThreadedServer
 
 log = logging.getLogger("drivesim.viewer.gateway")
 
@@ -34,42 +34,19 @@ MAX_MESSAGE = 50 * 1024 * 1024  # viser's own limit
 PASSED_HEADERS = ("Content-Type", "Content-Encoding", "Cache-Control", "Last-Modified", "ETag")
 
 
-class Gateway:
+class Gateway(ThreadedServer):
+    thread_name = "viewer-gateway"
+    what = "the operator view"
+
     def __init__(
         self, host: str, port: int, upstream_port: int, guard: AccessGuard, tls: ssl.SSLContext | None = None
     ) -> None:
-        self.host = host
-        self.requested_port = port
-        self.port = 0
+        super().__init__(host, port)
         self.upstream_port = upstream_port
         self.guard = guard
         self._tls = tls
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread: threading.Thread | None = None
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
-        self._server: Server | None = None
         self.relay_ports: set[int] = set()  # local ports of the relay's sockets to viser
         self.relayed = 0
-
-    def start(self, timeout_s: float = 10.0) -> None:
-        self._thread = threading.Thread(target=self._run, name="viewer-gateway", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout_s):
-            raise RuntimeError("the operator view's server did not start")
-        if self._error is not None:
-            raise RuntimeError(f"the operator view cannot listen on {self.host}:{self.requested_port}: {self._error}")
-
-    def _run(self) -> None:
-        loop = asyncio.new_event_loop()
-        self._loop = loop
-        try:
-            loop.run_until_complete(self._serve())
-        except BaseException as exc:  # reaches start() through _error
-            self._error = exc
-            self._ready.set()
-        finally:
-            loop.close()
 
     async def _serve(self) -> None:
         self._stopped = asyncio.Event()
@@ -81,14 +58,6 @@ class Gateway:
             self.port = int(next(iter(server.sockets)).getsockname()[1])
             self._ready.set()
             await self._stopped.wait()
-
-    def stop(self) -> None:
-        loop = self._loop
-        if loop is not None and not loop.is_closed():
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._stopped.set)
-        if self._thread is not None:
-            self._thread.join(5.0)
 
     # ------------------------------------------------------------ HTTP: the token, then viser's page
 
