@@ -6,10 +6,10 @@ to the incoming one) reaches the safety core, which limits it and turns it into 
 are written at once. The core's own watchdog parks the seat when commands stop.
 
 Every frame of the followed instance is written, in frame order, while one arrives per write
-slot: the last few commands of each instance are kept, and the frame the seat has not had yet is
-handed to the core at the next slot (the core writes on its own grid, one frame per physics
-period); when more than one waits (a burst after a stall), the newest goes out and the older are
-superseded, so no backlog of latency builds up. A frame older than the gate's ``command_max_age_s`` when
+slot: the last few commands of each instance are kept, and the oldest frame the seat has not had
+yet is handed to the core at the next slot (the core writes on its own grid, two slots per
+physics period), so a backlog drains by itself; when more than four wait (a long stall), the
+newest goes out and the older are superseded. A frame older than the gate's ``command_max_age_s`` when
 its slot comes is skipped (counter ``frames_stale``): the gate would refuse it.
 ``command_frame`` in the state is the frame whose command the targets written in that step
 came from (-1 when no targets were written, or they were not from a command).
@@ -83,11 +83,11 @@ OPEN_WARNING = (
 # such message would otherwise make every later real frame look old (10 s of frames at 90 Hz).
 MAX_FRAME_JUMP = 900
 MAX_SOURCES = 16  # cueing instances tracked at once: a flood of made-up names must not grow the table
-# Unwritten frames of the followed instance before the newest jumps the queue. The core writes one
-# frame per slot, slots come at the frame rate: a backlog never drains by itself, and each frame
-# of it is a frame period of latency, so after a burst (a stall upstream) the seat goes straight
-# to the newest frame (counted as frames_superseded).
-MAX_BACKLOG = 1
+# Unwritten frames of the followed instance before the newest jumps the queue. With two write
+# slots per frame period a backlog drains by itself (one extra frame a period: a burst of four
+# after a stall is caught up within four frames); a longer one would be latency, so the newest
+# goes out (counted as frames_superseded).
+MAX_BACKLOG = 4
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
 # What an operator reads after "arm refused: ...": the cause and what to do.
@@ -113,7 +113,7 @@ class PlatformParams(Params):
     serial_port: str = param(DEFAULT_PORT, "serial device of the SMC3 controller (or the emulator's link)", live=False)
     baudrate: int = param(BAUDRATE, "serial speed", live=False)
     frame_rate_hz: float = param(
-        90.0, "physics frame rate the platform serves; frames are written on a grid of this rate",
+        90.0, "physics frame rate the platform serves; frames are written on a grid of twice this rate",
         unit="Hz", min=20.0, max=1000.0, live=False,
     )  # fmt: skip
     tick_hz: float = param(200.0, "own tick rate for the watchdog, parking and feedback polls", unit="Hz",
@@ -151,9 +151,11 @@ class PlatformParams(Params):
 
 
 def core_config(p: PlatformParams) -> CoreConfig:
-    # The core writes on its own grid, one frame per physics period (its phase follows the
-    # commands' arrivals), so the envelope's per-frame bounds are computed for that period.
-    limits = {"frame_period_s": max(0.001, min(0.05, 1.0 / p.frame_rate_hz)), **p.limits}
+    # The core writes on its own grid of two slots per physics period, so the envelope's per-frame
+    # bounds are computed for half a period: a command waits at most half a frame for its slot,
+    # and a frame that came late (jitter) is written at the next slot while the one after it still
+    # gets its own, so no frame is lost and no backlog of latency builds up.
+    limits = {"frame_period_s": max(0.001, min(0.05, 0.5 / p.frame_rate_hz)), **p.limits}
     try:
         return CoreConfig(
             limits=EnvelopeLimits.from_mapping(limits),

@@ -381,9 +381,13 @@ def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limit
         f"hot-swap: emulator received {len(writes)} writes (platform frames_sent {status.detail['frames_sent']}), "
         f"{incomplete} partial, largest gap {max(gaps) * 1e3:.1f} ms; counters {status.counters}"
     )
-    # One limiter step per write, writes never closer than the frame period: the per-frame bounds
-    # are checked over the write sequence itself, as one contiguous run.
-    check_frames([(k * period_ns, c) for k, c in enumerate(by_motor)], limits, kin)
+    # The core writes one limiter frame per slot of its grid; a slot it woke too late for is
+    # stepped but not written. So each write goes on the grid slot its receive time falls on (the
+    # emulator's clock; its jitter is far below half a slot), and check_frames checks the limits
+    # over each unbroken run of slots.
+    t0 = writes[0][0]
+    slots = [round((w[0] - t0) * 1e9 / period_ns) for w in writes]
+    check_frames([(k * period_ns, c) for k, c in zip(slots, by_motor, strict=True)], limits, kin)
 
     assert incomplete == 0
     assert len(writes) >= len(written)

@@ -269,7 +269,7 @@ def real_time_violations(
 
 # -- a core stepped as the shell steps it ------------------------------------------------------
 
-DRIVE_CFG = CoreConfig(limits=EnvelopeLimits(frame_period_s=1 / 90))  # as the service sets it at 90 Hz
+DRIVE_CFG = CoreConfig(limits=EnvelopeLimits(frame_period_s=0.5 / 90))  # as the service sets it at 90 Hz
 DRIVE_TICK_NS = 5 * MS
 PoseFn = Callable[[int], tuple[float, float, float]]
 
