@@ -78,6 +78,7 @@ HOLD_TOLERANCE_COUNTS = 9.0
 PHASE_STEP_NS = 100_000
 PHASE_MARGIN_NS = 200_000
 MAX_CATCH_UP_SLOTS = 12
+STARVED_NS = 50_000_000  # a gap between steps this long means the loop was starved
 
 
 class Reason(Enum):
@@ -430,6 +431,7 @@ class PlatformCore:
         self.hold_frames = 0  # target frames sent to hold the seat where it is measured
         self.feedback_outliers = 0
         self._version_candidate: int | None = None
+        self._last_step_ns = now_ns
         self.parameter_replies: dict[str, tuple[int, int]] = {}  # newest answer per letter (tune read-back)
 
     # -- operator and link inputs ---------------------------------------------------------------
@@ -610,6 +612,13 @@ class PlatformCore:
         return step
 
     def step(self, now_ns: int, command: PoseCommand | None = None) -> CoreOutput:
+        if now_ns - self._last_step_ns > STARVED_NS:
+            # This loop did not run for a while (a starved host): whether a motor followed its
+            # targets, or the firmware held them, meanwhile cannot be judged from what was (not)
+            # seen; judge afresh from here.
+            for fb in self._feedback:
+                fb.stall_since_ns = fb.track_since_ns = fb.mismatch_since_ns = None
+        self._last_step_ns = now_ns
         fresh = command is not None and self.gate.check(now_ns, command) is None
         if command is not None and fresh:
             last = self._last_valid_ns
