@@ -12,26 +12,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from drivesim.common.ssq_items import SSQ_ITEMS
+
 KEY_VERSION = "kennedy1993"  # stored with every administration; scores are recomputed from answers
 
-ITEMS: tuple[str, ...] = (
-    "General discomfort",
-    "Fatigue",
-    "Headache",
-    "Eyestrain",
-    "Difficulty focusing",
-    "Increased salivation",
-    "Sweating",
-    "Nausea",
-    "Difficulty concentrating",
-    "Fullness of head",
-    "Blurred vision",
-    "Dizzy (eyes open)",
-    "Dizzy (eyes closed)",
-    "Vertigo",
-    "Stomach awareness",
-    "Burping",
-)
+ITEMS = SSQ_ITEMS  # the sixteen symptoms, as printed on the questionnaire (defined once, in common)
 N_ITEMS = len(ITEMS)
 
 # Item numbers (1-based, as printed on the questionnaire) of each subscale.

@@ -24,6 +24,7 @@ import json
 import math
 import struct
 import typing
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -398,7 +399,7 @@ def parse_json(data: bytes) -> Sample:
 
 
 @dataclass(frozen=True)
-class FormatSpec:
+class FormatSpec(ABC):
     """One source format: its parser (bytes → Sample) and the VehicleState fields it can give."""
 
     name: str
@@ -406,8 +407,9 @@ class FormatSpec:
     provides: tuple[str, ...]
     order: str  # how late and duplicate packets are told: "none", "sender time", "sender counter"
 
-    def parse(self, data: bytes) -> Sample:  # replaced per format below
-        raise NotImplementedError
+    @abstractmethod
+    def parse(self, data: bytes) -> Sample:
+        """The datagram as a Sample in the built-in physics' frames and units; ValueError if malformed."""
 
 
 @dataclass(frozen=True)

@@ -5,10 +5,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
+from abc import ABC, abstractmethod
 from typing import Any
 
 
-class ThreadedServer:
+class ThreadedServer(ABC):
     """Runs :meth:`_serve` in an event loop on a daemon thread. :meth:`start` returns once it
     listens (``port`` set) or raises saying why not; :meth:`stop` ends it. A subclass's
     ``_serve`` sets ``self.port`` and ``self._ready``, then awaits ``self._stopped``."""
@@ -46,8 +47,9 @@ class ThreadedServer:
         finally:
             loop.close()
 
+    @abstractmethod
     async def _serve(self) -> None:
-        raise NotImplementedError
+        """Listen, set ``port`` and ``_ready``, serve until ``_stopped`` is set."""
 
     def stop(self) -> None:
         loop = self._loop
