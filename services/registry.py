@@ -19,6 +19,7 @@ SERVICES: dict[str, str] = {
     "experiment": "drivesim.services.experiment.service:ExperimentService",
     "viewer": "drivesim.services.viewer.service:ViewerService",
     "telemetry": "drivesim.services.telemetry.service:TelemetryService",
+    "foxglove": "drivesim.services.foxglove.service:FoxgloveService",
 }
 
 

@@ -3,6 +3,8 @@
 - ``to_json_mcap``: the same channels with JSON messages and the same JSON Schemas — what
   Foxglove opens (it documents ``json`` + ``jsonschema``, not msgpack). Bytes become base64
   strings, non-finite floats null; a payload that is not msgpack is kept as ``{"raw_base64": ...}``.
+  Beside them, the frame transforms world → car → seat and the track's scene that the live
+  Foxglove bridge sends (``services/foxglove/convert.py``), so the 3D panel shows the drive.
 - ``to_csv``: one CSV per key, nested fields flattened with dotted names
   (``pose.pitch``, ``motor_targets.0``), times in ns.
 """
@@ -23,7 +25,8 @@ from mcap.records import Channel, Message, Schema
 from mcap.writer import Writer
 from tqdm import tqdm
 
-from drivesim.services.recorder.mcapfile import PART_SUFFIX
+from drivesim.services.foxglove import convert
+from drivesim.services.recorder.mcapfile import PART_SUFFIX, message_encoding
 
 RAW_FIELD = "raw_base64"
 
@@ -43,16 +46,22 @@ def jsonable(value: Any) -> Any:
     return value
 
 
-def decode_payload(channel: Channel, data: bytes) -> Any:
-    """The message as a JSON-ready value; undecodable payloads come back as raw base64."""
+def decode_bytes(encoding: str, data: bytes) -> Any:
+    """A payload as a JSON-ready value, by its MCAP message encoding (or its Zenoh encoding, as
+    the live bridge sees it); undecodable payloads come back as raw base64."""
+    encoding = message_encoding(encoding)
     try:
-        if channel.message_encoding == "msgpack":
+        if encoding == "msgpack":
             return jsonable(msgpack.unpackb(data, raw=False, strict_map_key=False))
-        if channel.message_encoding == "json":
+        if encoding == "json":
             return json.loads(data)
     except Exception:  # garbage kept by the recorder: show it, do not drop it
         pass
     return {RAW_FIELD: base64.b64encode(data).decode()}
+
+
+def decode_payload(channel: Channel, data: bytes) -> Any:
+    return decode_bytes(channel.message_encoding, data)
 
 
 def _messages(path: Path, desc: str, progress: bool) -> Iterator[tuple[Schema | None, Channel, Message]]:
@@ -66,8 +75,77 @@ def _messages(path: Path, desc: str, progress: bool) -> Iterator[tuple[Schema | 
                 yield item
 
 
-def to_json_mcap(source: Path, output: Path, progress: bool = False) -> int:
-    """Write ``output`` with every message as JSON; returns the number of messages written."""
+def recorded_track(source: Path) -> str:
+    """The physics service's ``track`` parameter as the recording noted it ('' = the study's)."""
+    with source.open("rb") as f:
+        for md in make_reader(f).iter_metadata():
+            if md.name != "drivesim.params":
+                continue
+            for name, text in md.metadata.items():
+                if not name.startswith("physics/"):
+                    continue
+                try:
+                    value = json.loads(text)
+                except ValueError:
+                    continue
+                params = value.get("params", value) if isinstance(value, dict) else {}
+                if isinstance(params, dict) and isinstance(params.get("track"), str):
+                    return str(params["track"])
+    return ""
+
+
+class _Foxglove3D:
+    """The 3D picture beside the rig's channels: the transforms the states yield and the track's
+    scene (foxglove.convert, the same code as the live bridge)."""
+
+    def __init__(self, writer: Writer, track_param: str) -> None:
+        self.writer = writer
+        self.track_param = track_param
+        self.channels: dict[str, int] = {}
+        self.rigs: set[str] = set()
+
+    def _channel(self, topic: str, schema: dict[str, Any]) -> int:
+        ch = self.channels.get(topic)
+        if ch is None:
+            sid = self.writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+            ch = self.channels[topic] = self.writer.register_channel(topic, "json", sid, {"drivesim.derived": "3d"})
+        return ch
+
+    def _write(self, topic: str, schema: dict[str, Any], body: Any, log_time: int) -> None:
+        data = json.dumps(body, separators=(",", ":")).encode()
+        self.writer.add_message(self._channel(topic, schema), log_time, data, log_time, 0)
+
+    def on_message(self, key: str, body: Any, log_time: int) -> int:
+        """Write what the message yields; returns the number of messages written."""
+        split = convert.rig_suffix(key)
+        if split is None or not isinstance(body, dict):
+            return 0
+        rig, suffix = split
+        stamp = body.get("stamp_ns")
+        tf = convert.transforms_for(suffix, body, stamp if isinstance(stamp, int) and stamp > 0 else log_time)
+        if tf is None:
+            return 0
+        written = 0
+        scene_topic = f"drivesim/{rig}/{convert.SCENE_SUFFIX}"
+        if rig not in self.rigs:  # the scene once per rig that moves, at its first state
+            self.rigs.add(rig)
+            from drivesim.common.config import ConfigError
+            from drivesim.services.physics.service import track_for
+
+            try:
+                track = track_for(self.track_param)
+            except ConfigError:  # the track file is not on this machine: transforms, but no road
+                track = None
+            if track is not None:
+                self._write(scene_topic, convert.SCENE_UPDATE_SCHEMA, convert.scene_update(track, log_time), log_time)
+                written += 1
+        self._write(f"drivesim/{rig}/{convert.TRANSFORMS_SUFFIX}", convert.FRAME_TRANSFORMS_SCHEMA, tf, log_time)
+        return written + 1
+
+
+def to_json_mcap(source: Path, output: Path, progress: bool = False, scene: bool = True) -> int:
+    """Write ``output`` with every message as JSON, plus (``scene``) Foxglove frame transforms and
+    the track's scene; returns the number of messages written."""
     source, output = Path(source), Path(output)
     tmp = output.with_name(output.name + PART_SUFFIX)
     count = 0
@@ -76,6 +154,7 @@ def to_json_mcap(source: Path, output: Path, progress: bool = False) -> int:
         writer.start(profile="", library="drivesim export --json")
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
+        three_d = _Foxglove3D(writer, recorded_track(source)) if scene else None
         for schema, channel, message in _messages(source, "export json", progress):
             ch = channels.get(channel.id)
             if ch is None:
@@ -85,9 +164,12 @@ def to_json_mcap(source: Path, output: Path, progress: bool = False) -> int:
                     schemas[schema.id] = sid
                 meta = {**channel.metadata, "drivesim.exported_from": str(source)}
                 ch = channels[channel.id] = writer.register_channel(channel.topic, "json", sid, meta)
-            body = json.dumps(decode_payload(channel, message.data), separators=(",", ":")).encode()
+            value = decode_payload(channel, message.data)
+            body = json.dumps(value, separators=(",", ":")).encode()
             writer.add_message(ch, message.log_time, body, message.publish_time, message.sequence)
             count += 1
+            if three_d is not None:
+                count += three_d.on_message(channel.topic, value, message.log_time)
         with source.open("rb") as f:
             reader = make_reader(f)
             for md in reader.iter_metadata():
