@@ -9,9 +9,14 @@ times, and the seat's actual mode (what the platform reports, beside what the pr
 says at once, loudly, when the platform stopped the seat by itself (e.g. its watchdog parked it
 mid-lap: the operator re-arms it, nothing here does); reads each SSQ item for the experimenter
 to say aloud and takes the answer (a bad value is said so and asked again, never stored); takes
-FMS ratings when due; and marks a crash or aborts on command. ``--answers FILE`` takes the
-answers from a file instead (tests, demos): whitespace-separated tokens, ``#`` comments, each
-token answering the next prompt as if typed.
+FMS ratings when due; and marks a crash or aborts on command. Every entry is acknowledged with
+what was recorded and when (``f 3`` → "FMS 3 recorded at exposure 04:12, lap 2 at 01:05").
+
+In a terminal (also over plain ssh and in tmux) a status line stays fixed at the bottom — phase,
+lap, lap time, exposure, seat mode, recording file, last FMS — while the log scrolls above it
+(prompt_toolkit's bottom toolbar); ``--plain``, a pipe or TERM=dumb print it every 10 s instead.
+``--answers FILE`` takes the answers from a file instead (tests, demos): whitespace-separated
+tokens, ``#`` comments, each token answering the next prompt as if typed.
 
 Ctrl-C stops the console; the session stays resumable: run the same command again.
 """
@@ -19,6 +24,10 @@ Ctrl-C stops the console; the session stays resumable: run the same command agai
 from __future__ import annotations
 
 import argparse
+import asyncio
+import os
+import queue
+import re
 import select
 import sys
 import threading
@@ -81,9 +90,16 @@ def bus_link(bus: Any, instance: str) -> Link:
 class Terminal:
     """Operator input from the terminal, with a timeout so the console can show time passing."""
 
+    fixed_status = False  # True: the status line stays on screen by itself (no periodic repeat)
+
     def __init__(self, stdin: TextIO = sys.stdin, out: TextIO = sys.stdout) -> None:
         self.stdin = stdin
         self.out = out
+        self.status = ""
+
+    def run(self, work: Callable[[], int]) -> int:
+        """Run the console's loop ``work`` with this terminal; returns its exit code."""
+        return work()
 
     def say(self, text: str) -> None:
         print(text, file=self.out, flush=True)
@@ -105,6 +121,109 @@ class Terminal:
         if not line:
             raise EOFError
         return line.strip()
+
+
+_EOF, _INTERRUPT = object(), object()
+
+
+class StatusTerminal(Terminal):
+    """A terminal with the status line fixed at its bottom (prompt_toolkit's bottom toolbar) and the
+    log scrolling above it. The console's loop runs in a worker thread; this thread owns the
+    terminal, reads each line and hands it over. Ctrl-C and Ctrl-D reach the loop as
+    KeyboardInterrupt and EOFError at its next read."""
+
+    fixed_status = True
+
+    def __init__(self) -> None:
+        super().__init__()
+        from prompt_toolkit import PromptSession
+
+        self.lines: queue.Queue[object] = queue.Queue()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._prompt = "> "
+        self.session: Any = PromptSession(
+            message=lambda: self._prompt, bottom_toolbar=lambda: " " + self.status, refresh_interval=0.5
+        )
+
+    def run(self, work: Callable[[], int]) -> int:
+        async def main() -> int:
+            self._loop = asyncio.get_running_loop()
+            worker = asyncio.ensure_future(asyncio.to_thread(work))
+            try:
+                while not worker.done():
+                    reading = asyncio.ensure_future(self.session.prompt_async())
+                    await asyncio.wait({worker, reading}, return_when=asyncio.FIRST_COMPLETED)
+                    if not reading.done():
+                        reading.cancel()
+                        break
+                    try:
+                        self.lines.put(reading.result())
+                    except KeyboardInterrupt:
+                        self.lines.put(_INTERRUPT)
+                    except EOFError:
+                        self.lines.put(_EOF)
+                return await worker
+            finally:
+                self._loop = None
+
+        return asyncio.run(main())
+
+    def _redraw(self) -> None:
+        app = self.session.app
+        if app.is_running:
+            app.invalidate()
+
+    def say(self, text: str) -> None:
+        """Print above the prompt and status line; returns once it is on the screen."""
+        loop = self._loop
+        if loop is None:
+            print(text, file=self.out, flush=True)
+            return
+
+        async def write() -> None:
+            from prompt_toolkit.application import run_in_terminal
+
+            def out() -> None:
+                print(text, file=self.out, flush=True)
+
+            if self.session.app.is_running:
+                await run_in_terminal(out)  # the prompt and toolbar step aside and are drawn again below
+            else:
+                out()
+
+        asyncio.run_coroutine_threadsafe(write(), loop).result()
+
+    def _line(self, timeout_s: float | None) -> str | None:
+        try:
+            item = self.lines.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+        if item is _INTERRUPT:
+            raise KeyboardInterrupt
+        if item is _EOF:
+            raise EOFError
+        return str(item).strip()
+
+    def ask(self, prompt: str) -> str:
+        self._prompt = prompt
+        self._redraw()
+        try:
+            line = self._line(None)
+        finally:
+            self._prompt = "> "
+            self._redraw()
+        assert line is not None
+        return line
+
+    def command(self, timeout_s: float) -> str | None:
+        self._redraw()  # the status may have changed
+        return self._line(timeout_s)
+
+
+def open_terminal(plain: bool = False) -> Terminal:
+    """The status-line terminal where there is a real one to draw on, else plain lines."""
+    tty = sys.stdin.isatty() and sys.stdout.isatty() and os.environ.get("TERM", "dumb") != "dumb"
+    return Terminal() if plain or not tty else StatusTerminal()
 
 
 class AnswerFile(Terminal):
@@ -153,6 +272,33 @@ def status_line(st: dict[str, Any]) -> str:
     return "  ".join(parts)
 
 
+def status_bar(st: dict[str, Any], recording: str = "") -> str:
+    """The fixed bottom line: what the experimenter needs at a glance."""
+    parts = [f"{st['phase']}"]
+    if st["trials"]:
+        parts.append(f"lap {st['trial']}/{st['trials']}")
+    if st["kind"] == "drive":
+        parts.append(f"lap time {_clock(st['phase_elapsed_s'])}")
+    else:
+        dur = f"/{_clock(st['phase_duration_s'])}" if st["phase_duration_s"] else ""
+        parts.append(f"time {_clock(st['phase_elapsed_s'])}{dur}")
+    parts.append(f"exposure {_clock(st['exposure_s'])}")
+    parts.append(f"seat {_seat(st)}")
+    parts.append(f"rec {Path(recording).name}" if recording else "rec -")
+    parts.append(f"FMS {st['fms']}" if st.get("fms", -1) >= 0 else "FMS -")
+    if st.get("platform_alert"):
+        parts.append(f"!! {st['platform_alert']}")
+    return " | ".join(parts)
+
+
+def _when(st: dict[str, Any]) -> str:
+    """When an entry was recorded, as the session counts time."""
+    at = f"at exposure {_clock(st['exposure_s'])}"
+    if st["kind"] == "drive" and st["trial"]:
+        at += f", lap {st['trial']} at {_clock(st['phase_elapsed_s'])}"
+    return at
+
+
 def _seat(st: dict[str, Any]) -> str:
     """The platform's actual mode as it reports it, '?' when nothing is heard from it."""
     mode = str(st.get("platform_mode") or "")
@@ -188,11 +334,16 @@ class Console:
         self.link = link
         self.io = io
         self._alert = ""
+        self.recording = ""  # the recorder's current file, kept up to date by whoever knows it
+
+    def _show(self, st: dict[str, Any]) -> None:
+        self.io.status = status_bar(st, self.recording)
 
     def _seat_news(self, st: dict[str, Any]) -> None:
         """Say a seat alert the moment it appears (and when it is over); the status line repeats it."""
         alert = str(st.get("platform_alert") or "")
-        if alert == self._alert:
+        if re.sub(r"\d+", "#", alert) == re.sub(r"\d+", "#", self._alert):
+            self._alert = alert  # the same alert, its count of seconds going up: the status line shows it
             return
         if alert:
             self.io.say(alert_banner(alert))
@@ -208,6 +359,7 @@ class Console:
             if st["kind"] in ("finished", "aborted"):
                 self._summary(st)
                 return EXIT_FINISHED if st["kind"] == "finished" else EXIT_ABORTED
+            self._show(st)
             self._seat_news(st)
             here = (st["step"], st["administration"])
             if here != last_step:
@@ -220,7 +372,7 @@ class Console:
             if st["fms_due"]:
                 self.fms()
                 continue
-            if time.monotonic() - last_status >= STATUS_EVERY_S:
+            if not self.io.fixed_status and time.monotonic() - last_status >= STATUS_EVERY_S:
                 self.io.say(status_line(st))
                 last_status = time.monotonic()
             line = self.io.command(1.0)
@@ -250,10 +402,16 @@ class Console:
                 self.io.say(f"  ! {exc}; asked again")
                 continue
             res = self._try("answer", administration=administration, item=item, value=value)
+            if res is not None:
+                self.io.say(f"  recorded {item}/16 {ssq.ITEMS[item - 1]} = {value} ({ssq.RATINGS[value]})")
             if res is not None and "completed" in res:
                 done = res["completed"]
-                self.io.say(f"  SSQ {done['administration']} ({done['label']}) complete: total {done['total']:.2f}")
+                self.io.say(
+                    f"  SSQ {done['administration']} ({done['label']}) complete: total {done['total']:.2f}, "
+                    f"recorded {_when(res['state'])}"
+                )
             st = self.link.state()
+            self._show(st)
             self._seat_news(st)
 
     def fms(self) -> None:
@@ -263,23 +421,38 @@ class Console:
         except ValueError:
             self.io.say(f"  ! {text!r} is not a whole number 0-20; asked again")
             return
-        self._try("fms", value=value)
+        self._fms(value)
+
+    def _fms(self, value: int) -> None:
+        res = self._try("fms", value=value)
+        if res is not None:
+            self._show(res["state"])
+            self.io.say(f"  FMS {value} recorded {_when(res['state'])}")
 
     def command(self, line: str) -> None:
         word, _, rest = line.partition(" ")
         word = word.lower()
         if word in ("c", "crash"):
-            if self._try("crash") is not None:
-                self.io.say("  crash marked: the lap ends; the SSQ follows now")
+            st = self.link.state()  # the lap it ends
+            res = self._try("crash")
+            if res is not None:
+                at = _when({**st, "exposure_s": res["state"]["exposure_s"]})
+                self.io.say(f"  crash marked {at}: the lap ends; the SSQ follows now")
         elif word in ("f", "fms"):
             try:
-                self._try("fms", value=int(rest))
+                value = int(rest)
             except ValueError:
                 self.io.say("  ! write f and a whole number 0-20, e.g. f 3")
+            else:
+                self._fms(value)
         elif word.isdigit():
-            self._try("fms", value=int(word))
+            self._fms(int(word))
         elif word in ("n", "next"):
-            self._try("continue")
+            st = self.link.state()  # the step it ends
+            res = self._try("continue")
+            if res is not None:
+                at = _when({**st, "exposure_s": res["state"]["exposure_s"]})
+                self.io.say(f"  {st['phase']} ended by the operator {at}")
         elif word in ("s", "status"):
             self.io.say(status_line(self.link.state()))
         elif word in ("a", "abort"):
@@ -295,7 +468,9 @@ class Console:
             self.io.say("  not aborted")
             return
         reason = "emergency stop by the operator" if estop else "aborted by the operator"
-        self._try("abort", reason=reason, estop=estop)
+        res = self._try("abort", reason=reason, estop=estop)
+        if res is not None:
+            self.io.say(f"  {reason}: recorded {_when(res['state'])}")
 
     def _summary(self, st: dict[str, Any]) -> None:
         self.io.say(f"== session {st['session']} {st['kind']}: exposure {_clock(st['exposure_s'])}")
@@ -317,6 +492,8 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
     r.add_argument("--results", metavar="DIR", default="results", help="results folder (default ./results)")
     r.add_argument("--new-session", action="store_true", help="do not resume the participant's unfinished session")
     r.add_argument("--instance", default="main", help="experiment instance name (default main)")
+    r.add_argument("--recorder", default="main", help="recorder instance whose file the status line shows")
+    r.add_argument("--plain", action="store_true", help="plain lines: no fixed status line (the status every 10 s)")
     rig_options(r)
     r.set_defaults(func=cmd_run)
 
@@ -342,7 +519,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         "new_session": args.new_session,
     }
     core = build_core(ExperimentService, cfg, args.instance, extra)
-    io: Terminal = AnswerFile(Path(args.answers)) if args.answers else Terminal()
+    io: Terminal = AnswerFile(Path(args.answers)) if args.answers else open_terminal(args.plain)
     setup_logging(f"experiment/{args.instance}", args.log or "WARNING")  # the console owns the terminal
     with Bus.open(cfg, cfg.zenoh.mode) as bus:
         shell = ServiceShell(core, bus, SystemClock())
@@ -356,16 +533,33 @@ def cmd_run(args: argparse.Namespace) -> int:
         store = core.store
         io.say(f"session {store.session} of {args.participant}, protocol {args.protocol}; results in {store.folder}")
         code = EXIT_INTERRUPTED
+        console = Console(bus_link(bus, args.instance), io)
+        done = threading.Event()
+        threading.Thread(target=watch_recording, args=(bus, args.recorder, console, done), daemon=True).start()
         try:
-            code = Console(bus_link(bus, args.instance), io).run()
+            code = io.run(console.run)
         except KeyboardInterrupt:
             io.say("\nstopped; the session stays resumable: run the same command again")
         except (EOFError, AnswersExhausted) as exc:
             io.say(f"\nno more input ({exc or 'end of input'}); the session stays resumable")
         finally:
+            done.set()
             shell.request_stop()
             thread.join(10.0)
         return code
+
+
+def watch_recording(bus: Any, instance: str, console: Console, done: threading.Event, every_s: float = 2.0) -> None:
+    """Keep the console's recording file up to date from the recorder's status (its own thread:
+    a recorder that does not answer never holds the console)."""
+    while not done.is_set():
+        try:
+            res = bus.query("status", timeout_s=1.0, service="recorder", instance=instance)
+            detail = res.replies[0][1].detail if res.replies else {}
+            console.recording = str(detail.get("path", "")) if detail.get("recording") else ""
+        except Exception:  # the bus is closing: the console is finishing too
+            return
+        done.wait(every_s)
 
 
 def cmd_report(args: argparse.Namespace) -> int:

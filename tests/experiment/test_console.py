@@ -100,3 +100,65 @@ def test_a_whole_questionnaire_typed_in_a_terminal_with_a_bad_answer(rig: Rig, t
     items = [int(rows[0][f"item_{i:02d}"]) for i in range(1, 17)]
     assert items == [1, *[0] * 14, 2]  # the bad 7 was never stored
     assert (rows[0]["location"], rows[0]["total"]) == ("standing", "14.96")
+
+
+DRIVE_PROTOCOL = """name = "ack"
+[end]
+max_lap_s = 600.0
+[[phase]]
+name = "familiarise"
+kind = "familiarise"
+duration_s = 600.0
+[[phase]]
+name = "laps"
+kind = "drive"
+laps = 1
+[[phase]]
+name = "post"
+kind = "post_exposure"
+"""
+
+
+def test_every_entry_is_acknowledged_and_the_status_line_stays_at_the_bottom(
+    rig: Rig, tmux: Tmux, tmp_path: Path
+) -> None:
+    protocol = tmp_path / "ack.toml"
+    protocol.write_text(DRIVE_PROTOCOL)
+    console = [
+        sys.executable, "-m", "drivesim.services.cli", "experiment", "run", "--participant", "TA",
+        "--protocol", str(protocol), "--results", str(tmp_path / "results"), *rig.args,
+    ]  # fmt: skip
+    shell = f"{shlex.join(console)}; echo EXIT=$?; exec cat"
+    height = 24
+    tmux("new-session", "-d", "-s", "console", "-x", "150", "-y", str(height), shell)
+
+    def bottom() -> str:
+        return tmux("capture-pane", "-p", "-t", "console").splitlines()[-1]
+
+    tmux.wait_for("== familiarise")
+    assert wait_until(
+        lambda: bottom().startswith(" familiarise | lap 0/1 | time 00:") and "exposure" in bottom(), 20.0
+    ), tmux.screen()
+    tmux.type("n")
+    tmux.wait_for("familiarise ended by the operator at exposure 00:")
+    tmux.wait_for("== lap 1 of 1")
+    for _ in range(12):  # scroll the log well past one screen: the status line stays put
+        tmux.type("?")
+    tmux.type("f 3")
+    tmux.wait_for("FMS 3 recorded at exposure 00:")
+    assert " lap 1 at 00:" in tmux.screen()
+    assert wait_until(lambda: "FMS 3" in bottom() and "lap 1/1" in bottom() and "lap time" in bottom(), 20.0), (
+        tmux.screen()
+    )
+    assert "seat ?" in bottom() and "rec -" in bottom()  # no platform, no recorder on this rig
+    tmux.type("f 30")
+    tmux.wait_for("! ")  # refused, and said so: nothing recorded
+    assert "FMS 30 recorded" not in tmux.screen()
+    tmux.type("c")
+    tmux.wait_for("crash marked at exposure 00:")
+    tmux.wait_for(" 1/16 General discomfort")
+    tmux.type("abort")
+    tmux.wait_for("type yes")
+    tmux.type("yes")
+    tmux.wait_for("aborted by the operator: recorded at exposure 00:")
+    tmux.wait_for("EXIT=1")
