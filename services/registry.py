@@ -20,6 +20,7 @@ SERVICES: dict[str, str] = {
     "viewer": "drivesim.services.viewer.service:ViewerService",
     "telemetry": "drivesim.services.telemetry.service:TelemetryService",
     "foxglove": "drivesim.services.foxglove.service:FoxgloveService",
+    "lsl": "drivesim.services.lsl.service:LslService",
 }
 
 

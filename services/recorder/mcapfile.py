@@ -191,14 +191,16 @@ class RecordingFile:
     def size_bytes(self) -> int:
         return self.sink.pos
 
-    def channel(self, key: str, zenoh_encoding: str, topic: Topic | None, rig: str) -> Channel:
+    def channel(
+        self, key: str, zenoh_encoding: str, topic: Topic | None, rig: str, extra_meta: dict[str, str] | None = None
+    ) -> Channel:
         ch = self.channels.get(key)
         if ch is not None:
             if zenoh_encoding != ch.zenoh_encoding:
                 ch.encoding_mismatches += 1  # kept on the key's channel all the same
             return ch
         schema_id = 0
-        meta = {"zenoh.encoding": zenoh_encoding, "key": key, "drivesim.rig": rig}
+        meta = {"zenoh.encoding": zenoh_encoding, "key": key, "drivesim.rig": rig, **(extra_meta or {})}
         if topic is not None and topic.msg_type is not None:
             schema_id = self._schema(topic.msg_type)
             meta["drivesim.topic"] = topic.name

@@ -32,7 +32,7 @@ import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -44,6 +44,9 @@ from drivesim.common.topics import find
 from drivesim.common.version import VERSION
 from drivesim.services.recorder.mcapfile import PART_SUFFIX, RecordingFile, SeqTracker, read_seq
 from drivesim.services.recorder.recover import Leftover, leftover_parts, recover_leftover
+
+if TYPE_CHECKING:
+    from drivesim.services.recorder.lsl_inlets import LslInlets
 
 log = logging.getLogger("drivesim.recorder")
 
@@ -74,6 +77,12 @@ class RecorderParams(Params):
     context_timeout_s: float = param(
         1.0, "how long to wait for live services' parameters at each file start", unit="s", min=0.1, max=10.0
     )
+    lsl_inlets: list[str] = param(
+        [],
+        "names of Lab Streaming Layer streams to record beside the rig (a physiological sensor, an eye "
+        "tracker), on channels lsl/<name> with LSL's clock offsets; needs the lsl extra",
+        live=False,
+    )
     recover_at_start: bool = param(
         True,
         "at start, rebuild the .part files crashed recorders left in output_dir (in the background)",
@@ -86,6 +95,17 @@ class RecorderParams(Params):
 
 
 # ---------------------------------------------------------------- writer-thread commands
+
+
+@dataclass
+class _External:
+    """A message from outside the bus (an LSL inlet) for its own channel."""
+
+    key: str
+    log_ns: int
+    publish_ns: int
+    payload: bytes
+    meta: dict[str, str]
 
 
 @dataclass
@@ -148,6 +168,8 @@ class _Writer:
                         return
                 elif isinstance(item, _Context):
                     self._context(item)
+                elif isinstance(item, _External):
+                    self._record_external(item)
                 else:
                     self._record(item[0], item[1])
                 n += 1
@@ -223,6 +245,18 @@ class _Writer:
             self._fault(exc)
             return
         self.core.counters.add("messages_written")
+
+    def _record_external(self, item: _External) -> None:
+        if self.file is None:
+            self.core.counters.add("not_recording")
+            return
+        try:
+            ch = self.file.channel(item.key, "application/json", None, self.rig, item.meta)
+            self.file.add(ch, item.log_ns, item.publish_ns, item.payload)
+        except OSError as exc:
+            self._fault(exc)
+            return
+        self.core.counters.add("lsl_samples_written")
 
     def _maintain(self) -> None:
         if self.file is None:
@@ -439,6 +473,7 @@ class RecorderService(Core):
         self._state: dict[str, Any] = {"recording": False, "path": "", "session_id": "", "participant_id": ""}
         self._recovery: dict[str, Any] = {"state": "off", "recovered": [], "unrecovered": [], "live": []}
         self._recovery_lock = threading.Lock()
+        self._lsl: LslInlets | None = None
 
     @property
     def p(self) -> RecorderParams:
@@ -463,6 +498,11 @@ class RecorderService(Core):
             first = _Command("start", {"reason": "autostart"})
             self.queue.put(first)
         self.bus.subscribe_raw(f"{self.bus.prefix}/**", self._on_sample)
+        if self.p.lsl_inlets:
+            from drivesim.services.recorder.lsl_inlets import LslInlets
+
+            self._lsl = LslInlets(self.p.lsl_inlets, self._on_external)
+            self._lsl.start()
         if self.p.recover_at_start:
             self._recovery["state"] = "waiting"
             threading.Thread(
@@ -534,6 +574,9 @@ class RecorderService(Core):
             if len(shown) < _SHOWN:
                 shown.append(result.as_dict() if kind != "live" else str(result.source))
 
+    def _on_external(self, key: str, log_ns: int, publish_ns: int, payload: bytes, meta: dict[str, str]) -> None:
+        self.queue.put(_External(key, log_ns, publish_ns, payload, meta))
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # A Zenoh thread: take the receive time and hand over, nothing else.
         self.queue.put((time.time_ns(), sample))
@@ -576,6 +619,8 @@ class RecorderService(Core):
         return cmd.result
 
     def stop(self, now_ns: int) -> list[tuple[str, Message]]:
+        if self._lsl is not None:
+            self._lsl.stop()
         if self._thread is not None and self._thread.is_alive():
             cmd = _Command("quit", {"reason": "service stopping"})
             self.queue.put(cmd)
@@ -657,6 +702,8 @@ class RecorderService(Core):
                 for k, t in trackers.items()
             }
             detail["files"] = list(w.files[-5:])
+        if self._lsl is not None:
+            detail["lsl_inlets"] = {name: dict(st) for name, st in self._lsl.state.items()}
         with self._recovery_lock:
             detail["recovery_at_start"] = self._recovery["state"]
             detail["recovered_at_start"] = list(self._recovery["recovered"])
