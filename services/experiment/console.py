@@ -223,7 +223,12 @@ class StatusTerminal(Terminal):
 def open_terminal(plain: bool = False) -> Terminal:
     """The status-line terminal where there is a real one to draw on, else plain lines."""
     tty = sys.stdin.isatty() and sys.stdout.isatty() and os.environ.get("TERM", "dumb") != "dumb"
-    return Terminal() if plain or not tty else StatusTerminal()
+    if plain or not tty:
+        return Terminal()
+    try:
+        return StatusTerminal()
+    except ImportError:  # an install without prompt_toolkit: plain lines still work
+        return Terminal()
 
 
 class AnswerFile(Terminal):

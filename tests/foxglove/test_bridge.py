@@ -7,6 +7,7 @@ import json
 import math
 import struct
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -174,3 +175,23 @@ def test_live_bridge_advertises_schemas_streams_transforms_and_refuses_client_da
             assert xs == sorted(xs) and xs[-1] >= frame - 5  # in order, up to the last states sent
             assert {e["id"] for e in got[2][0][1]["entities"]} >= {"track", "car", "seat_delivered"}
             assert all(item.msg.x != 666.0 for item in seen_on_bus.drain())
+
+
+def test_the_shipped_layout_is_what_the_code_builds() -> None:
+    from drivesim.services.foxglove import layout
+
+    shipped = (Path(__file__).resolve().parents[2] / "docs" / "foxglove-layout.json").read_text()
+    assert shipped == layout.build(), "run: python -m drivesim.services.foxglove.layout > docs/foxglove-layout.json"
+    values: list[str] = []
+
+    def walk(node: Any) -> None:
+        if isinstance(node, dict):
+            values.extend(str(v) for k, v in node.items() if k == "value")
+            for v in node.values():
+                walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+
+    walk(json.loads(shipped))
+    assert '"drivesim/default/platform/state".delivered.pitch' in values  # a plot path Foxglove resolves
