@@ -151,15 +151,22 @@ def test_live_bridge_advertises_schemas_streams_transforms_and_refuses_client_da
             seen_on_bus = bus.subscriber("vehicle_state", "queue")
             ws.send(b"\x01" + struct.pack("<I", 7) + json.dumps(vehicle_state(x=666.0).to_map()).encode())
 
-            # 90 Hz of states for a second: transforms at that rate, and the scene.
+            # 90 Hz of states for 1.5 s, then read until the last one's transform and a scene are in.
             pub = bus.publisher("vehicle_state")
             got: dict[int, list[tuple[int, dict[str, Any]]]] = {1: [], 2: []}
             period = 1 / 90
             t0 = time.monotonic()
             frame = 0
-            while time.monotonic() - t0 < 1.5 or not got[2]:
-                assert time.monotonic() - t0 < 10.0, "no scene within 10 s"
-                if time.monotonic() >= t0 + frame * period:
+
+            def car_xs() -> list[float]:
+                return [m["transforms"][0]["translation"]["x"] for _, m in got[1]
+                        if m["transforms"][0]["child_frame_id"] == "car"]  # fmt: skip
+
+            while time.monotonic() - t0 < 1.5 or not got[2] or not car_xs() or car_xs()[-1] != frame - 1:
+                assert time.monotonic() - t0 < 20.0, (
+                    f"sent {frame}, got {len(car_xs())} transforms, {len(got[2])} scenes"
+                )
+                if time.monotonic() - t0 < 1.5 and time.monotonic() >= t0 + frame * period:
                     pub.put(vehicle_state(x=float(frame)))
                     frame += 1
                 try:
@@ -169,10 +176,14 @@ def test_live_bridge_advertises_schemas_streams_transforms_and_refuses_client_da
                 if isinstance(msg, bytes) and msg[0] == 1:
                     sub_id, log_time = struct.unpack_from("<IQ", msg, 1)
                     got[sub_id].append((log_time, json.loads(msg[13:])))
-            car = [m for _, m in got[1] if m["transforms"][0]["child_frame_id"] == "car"]
-            assert len(car) >= 0.8 * frame  # one transform per state, few if any lost
-            xs = [m["transforms"][0]["translation"]["x"] for m in car]
-            assert xs == sorted(xs) and xs[-1] >= frame - 5  # in order, up to the last states sent
+            xs = car_xs()
+            # One transform per state, in order, none lost (the first few may precede the subscription).
+            assert xs == [float(x) for x in range(frame - len(xs), frame)] and len(xs) >= 0.9 * frame
+            stamps = [
+                m["transforms"][0]["timestamp"] for _, m in got[1] if m["transforms"][0]["child_frame_id"] == "car"
+            ]
+            span_s = (stamps[-1]["sec"] - stamps[0]["sec"]) + (stamps[-1]["nsec"] - stamps[0]["nsec"]) / 1e9
+            assert len(xs) - 1 == pytest.approx(span_s * 90, rel=0.25)  # at the frame rate the states came at
             assert {e["id"] for e in got[2][0][1]["entities"]} >= {"track", "car", "seat_delivered"}
             assert all(item.msg.x != 666.0 for item in seen_on_bus.drain())
 
