@@ -19,6 +19,8 @@ SERVICES: dict[str, str] = {
     "experiment": "drivesim.services.experiment.service:ExperimentService",
     "viewer": "drivesim.services.viewer.service:ViewerService",
     "telemetry": "drivesim.services.telemetry.service:TelemetryService",
+    "foxglove": "drivesim.services.foxglove.service:FoxgloveService",
+    "lsl": "drivesim.services.lsl.service:LslService",
 }
 
 
