@@ -17,6 +17,7 @@ MS = 1_000_000
 
 
 def core(**params: Any) -> TelemetryService:
+    params.setdefault("port", 0)  # a started core opens its socket: any free port, not the default 4444
     c = TelemetryService(TelemetryParams.from_mapping(params, where="test"), "main")
     c.start(0) if params.get("clock") == "fixed" else None
     return c
