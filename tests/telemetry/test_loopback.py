@@ -51,17 +51,13 @@ class Plan:
     expected: list[dict[str, Any]] = field(default_factory=list)
     lost: int = 0
     late: int = 0
+    silences: int = 0  # gaps over SILENCE_S for certain: each ends the stream
+    maybe_silences: int = 0  # gaps within the clock's resolution of SILENCE_S
+    unsure: str = ""  # a gap that may have been a silence fell where it changes what is accepted
 
 
-def sequence(n: int, ordered: bool) -> list[int]:
-    """Packet indices in send order: every 50th skipped (lost); every 37th swapped with the next
-    (the earlier one arrives late). Without an order field the sender neither skips nor swaps."""
-    if not ordered:
-        return list(range(n))
-    idx = [k for k in range(n) if k % 50 != 49]
-    for i in range(10, len(idx) - 1, 37):
-        idx[i], idx[i + 1] = idx[i + 1], idx[i]
-    return idx
+SILENCE_S = 0.5  # the service's silence_timeout_s here (its largest)
+CALM = 3  # packets sent in order after a gap that may have been a silence
 
 
 def beamng_packet(k: int) -> bytes:
@@ -120,31 +116,88 @@ def plans() -> list[Plan]:
 
 
 def send(plan: Plan, port: int, stop: threading.Event) -> None:
+    """Packets 0 … n−1 at the plan's rate. Where the format is ordered, every 50th is left out
+    (lost) and now and then one is sent after its successor (late). What the source publishes
+    follows the issue's rule — a packet not newer than the newest is dropped — within one stream.
+
+    A loaded machine can stall this thread past the service's silence timeout; the service then
+    ends the stream (rightly: no packet came) and the next one starts ordering afresh. The gap
+    is measured around each sendto, so the test knows every silence that certainly happened and
+    every gap too close to call. Leaving a packet out or sending one late is done only when no
+    such gap can lie between it and its neighbours, so what is accepted, lost and late never
+    depends on where the service drew the line."""
     n = int(SOAK_S * plan.rate_hz)
-    order = sequence(n, plan.ordered)
     newest = -1
     outgauge: dict[str, Any] = {}
+    calm = CALM
+    last_before = last_after = None  # around the previous motion packet's sendto
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         period = 1 / plan.rate_hz
         t0 = time.monotonic()
-        for i, k in enumerate(order):
-            if stop.is_set():
-                return
+        slot = 0
+
+        def put(k: int, late: bool = False) -> bool:
+            """Send packet k; False if a gap before it may have ended the stream."""
+            nonlocal last_before, last_after, newest, outgauge
             data = plan.packet(k)
+            before = time.monotonic()
             s.sendto(data, ("127.0.0.1", port))
+            after = time.monotonic()
             plan.sent.append(data)
-            # The accepted packets, by the rule the issue states: a packet not newer than the newest is dropped.
-            if not plan.ordered or k > newest:
-                plan.lost += max(0, k - newest - 1) if plan.ordered else 0
+            quiet = True
+            if last_before is not None and last_after is not None:
+                if before - last_after > SILENCE_S:
+                    plan.silences += 1
+                    quiet = False
+                elif after - last_before > SILENCE_S:
+                    plan.maybe_silences += 1
+                    quiet = False
+            last_before, last_after = before, after
+            if late:
+                plan.late += 1
+            else:
+                plan.lost += k - newest - 1 if plan.ordered else 0
                 newest = k
                 plan.expected.append({**plan.expect(data), **outgauge})
-            else:
-                plan.late += 1
             if plan.aux is not None and k % 2 == 1:
                 aux = plan.aux(k)
                 s.sendto(aux, ("127.0.0.1", port))
                 outgauge = spec.expect_outgauge(aux)
-            time.sleep(max(0.0, t0 + (i + 1) * period - time.monotonic()))
+            return quiet
+
+        def pace() -> None:
+            nonlocal slot
+            slot += 1
+            time.sleep(max(0.0, t0 + slot * period - time.monotonic()))
+
+        def stalled() -> bool:
+            """Whether the stream may already count as silent (so a trick now could be misread)."""
+            return last_after is None or time.monotonic() - last_after > SILENCE_S / 2
+
+        k = 0
+        while k < n and not stop.is_set():
+            tricks = plan.ordered and calm == 0 and k + 1 < n and not stalled()
+            if tricks and k % 50 == 49:
+                k += 1  # left out: lost
+                if not put(k):
+                    plan.unsure = plan.unsure or f"a gap that may be a silence over the lost packet {k - 1}"
+            elif tricks and slot % 37 == 10:
+                quiet = put(k + 1)
+                pace()
+                if not quiet or stalled():  # the stream may have ended: k would not be late
+                    plan.unsure = plan.unsure or ("" if quiet else f"a gap that may be a silence before {k + 1}")
+                    k += 2
+                    calm = CALM
+                    continue
+                if not put(k, late=True):
+                    plan.unsure = plan.unsure or f"a gap that may be a silence before the late packet {k}"
+                k += 1
+            elif not put(k):
+                calm = CALM
+            else:
+                calm = max(0, calm - 1)
+            k += 1
+            pace()
 
 
 def status(bus: Bus) -> Any:
@@ -183,11 +236,18 @@ def test_three_formats_over_loopback_match_exactly_with_gap_free_frames(rig: Rig
                     s.sendto(plan.packet(j), ("127.0.0.1", port))
                     j += 1
                     time.sleep(0.1)
+
+        def settled(bus: Bus) -> Any:
+            """The status once the warm-up stream has ended (None until then)."""
+            st = status(bus)
+            return st if st is not None and not st.detail["streaming"] else None
+
+        bases = []
         for bus in buses:
-            assert wait_until(lambda b=bus: not status(b).detail["streaming"], 10.0)
-        base = [status(bus).counters for bus in buses]
-        collect()
-        warm = [len(g) for g in got]
+            assert wait_until(lambda b=bus: settled(b) is not None, 10.0)
+            bases.append(settled(bus))
+        base = [b.counters for b in bases]
+        first_frame = [int(b.detail["frame"]) for b in bases]  # the soak's first state has this id
         stop = threading.Event()
         senders = [threading.Thread(target=send, args=(plan, port, stop), daemon=True) for plan, _, port in runs]
         for t in senders:
@@ -196,26 +256,32 @@ def test_three_formats_over_loopback_match_exactly_with_gap_free_frames(rig: Rig
             collect()
             time.sleep(0.2)
         for i, (plan, _, _) in enumerate(runs):
+            assert not plan.unsure, f"{plan.name}: cannot tell what the source accepted: {plan.unsure}"
             assert wait_until(lambda i=i, p=plan: collect() and len(got[i]) >= len(p.expected), 10.0), plan.name
         time.sleep(0.5)  # nothing more may come: a surplus state would be a bug
         collect()
         for i, (plan, _, _) in enumerate(runs):
+            st = status(buses[i])
+            assert st is None or st.detail["overflow"] == 0, f"{plan.name}: the socket overflowed, packets lost"
             frames = [s.frame for s in got[i]]
             assert frames == list(range(frames[0], frames[0] + len(frames))), plan.name  # warm-up included
-            states = got[i][warm[i] :]
+            # By frame id, not by arrival: a warm-up state still on its way cannot pass for a soak state.
+            states = [s for s in got[i] if s.frame >= first_frame[i]]
             assert len(states) == len(plan.expected), (plan.name, len(states), len(plan.expected))
             bad = [(n, m) for n, (s, e) in enumerate(zip(states, plan.expected, strict=True))
                    if (m := spec.mismatches(s, e))]  # fmt: skip
             assert bad == [], (plan.name, bad[:3])
+            assert wait_until(lambda b=buses[i]: status(b) is not None, 10.0)
             st = status(buses[i])
-            assert st is not None
 
             def delta(name: str, i: int = i, st: Any = st) -> int:
                 return int(st.counters.get(name, 0)) - int(base[i].get(name, 0))
 
-            # A sender stalled past silence_timeout_s (a loaded machine) restarts the ordering: say so.
-            # One stream: a 0.5 s stall (sender or service, on a loaded machine) would restart the ordering.
-            assert delta("streams") == 1, f"{plan.name}: the stream restarted during the run"
+            # One stream, plus one more after every gap over the silence timeout (a stalled sender on
+            # a loaded machine); a gap too close to call may count either way.
+            streams = 1 + plan.silences
+            counted = delta("streams")
+            assert streams <= counted <= streams + plan.maybe_silences, (plan.name, counted, plan.silences)
             assert (delta("lost"), delta("late")) == (plan.lost, plan.late), plan.name
             assert st.counters.get("malformed", 0) == 0
             if plan.ordered:
