@@ -253,6 +253,8 @@ def cmd_status(args: argparse.Namespace) -> int:
                 "version": st.version if st else "?",
                 "last_error": st.last_error if st else "no status answer",
                 "rates_hz": {k: round(v, 1) for k, v in st.rates_hz.items()} if st else {},
+                "summary": str(st.detail.get("summary", "")) if st else "",  # e.g. a telemetry source and its rate
+                "detail": st.detail if st else {},
             }
         )
     if args.json:
@@ -268,6 +270,8 @@ def cmd_status(args: argparse.Namespace) -> int:
             f"{r['service']:<12} {r['instance']:<10} {r['state']:<9} {r['host'][:16]:<16} "
             f"{r['pid'] or '-':>7} {r['uptime_s'] if r['uptime_s'] is not None else '-':>8}  {r['last_error']}"
         )
+        if r["summary"]:
+            print(f"{'':<12} {r['summary']}")
     return 0
 
 

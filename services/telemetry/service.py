@@ -65,6 +65,7 @@ DEFAULTS.update(
     fz=9.81,
 )  # fmt: skip
 RATE_WINDOW_NS = 1_000_000_000
+SHOWN_MISSING = 6  # missing fields the one-line summary names before "+N more"
 
 
 @dataclass
@@ -309,9 +310,21 @@ class TelemetryService(Core):
         given = set(self._seen) if self.format.name == "json" else set(self.format.provides)
         return sorted(f for f in STATE_FIELDS if f not in given)
 
+    def summary(self, now_ns: int) -> str:
+        """One line for ``drivesim status`` and the operator view: the source, its packet rate,
+        whether it streams, and the fields it does not give."""
+        parts = [self.format.title, f"{self.packet_rate_hz(now_ns):.1f} packets/s",
+                 "streaming" if self.streaming else "silent"]  # fmt: skip
+        missing = self.missing_fields()
+        if missing:
+            more = len(missing) - SHOWN_MISSING
+            parts.append("lacks " + ", ".join(missing[:SHOWN_MISSING]) + (f", … (+{more})" if more > 0 else ""))
+        return " · ".join(parts)
+
     def status_detail(self) -> dict[str, Any]:
         now = self.clock.now_ns() if self.clock is not None else (self._last_motion_ns or 0)
         detail: dict[str, Any] = {
+            "summary": self.summary(now),
             "source": self.format.name,
             "source_title": self.format.title,
             "packet_rate_hz": round(self.packet_rate_hz(now), 1),

@@ -59,6 +59,7 @@ class Snapshot:
     events: tuple[str, ...] = ()
     last_action: str = ""
     driver: str = ""
+    sources: tuple[str, ...] = ()  # telemetry sources feeding the rig: name, packet rate, what they lack
 
 
 class _Mailbox:
@@ -378,7 +379,8 @@ class OperatorView:
                 f"lane {v.lane} · frame {v.frame}" + (" · HELD" if v.held else "") + (" · CRASHED" if v.crashed else "")
             )
         else:
-            lines.append("no vehicle state (is physics running?)")
+            lines.append("no vehicle state (is physics or a telemetry source running?)")
+        lines += [f"source: {_md_escape(line)}" for line in snap.sources]
         self._set_text("session", self._md_session, "  \n".join(lines))
 
         if p is not None:

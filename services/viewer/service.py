@@ -3,8 +3,10 @@
 - Operator view (viser, ``http://LISTEN:PORT/``): the study's track in 3D, the car at frame
   rate (scene updates decimated to ``scene_rate_hz``), the seat's commanded and delivered pose
   side by side, live plots of specific force against the delivered cue and of speed, the
-  session's phase, lap and lap time, the platform's mode and faults, and controls (arm, park,
-  e-stop, reset, the cueing instance, start / continue / abort the session). Each control is an
+  session's phase, lap and lap time, the telemetry source feeding the rig if one does (name,
+  packet rate, missing fields: its status, asked once a second while a page is open), the
+  platform's mode and faults, and controls (arm, park, e-stop, reset, the cueing instance,
+  start / continue / abort the session). Each control is an
   ordinary control query on the bus (origin ``viewer/<instance>``), and its outcome is published
   on the recorded ``viewer/actions`` key.
 - Driver view (``http://LISTEN:DRIVER_PORT/driver``): a first-person view from the driver's
@@ -62,6 +64,7 @@ from drivesim.services.viewer.driver import DriverServer, XrReport, scene_blob
 from drivesim.services.viewer.operator import GRAVITY, OperatorView, Snapshot
 from drivesim.services.viewer.scene import build_track_scene, flatten
 from drivesim.services.viewer.skew import SkewMeter
+from drivesim.services.viewer.sources import SourceWatch
 
 log = logging.getLogger("drivesim.viewer")
 
@@ -198,6 +201,7 @@ class ViewerService(Core):
         self._study: dict[str, Any] = {}
         self._vehicle: VehicleState | None = None
         self.guard: AccessGuard | None = None
+        self.sources: SourceWatch | None = None  # the telemetry source's name and rate, for the page
 
     @property
     def p(self) -> ViewerParams:
@@ -219,6 +223,9 @@ class ViewerService(Core):
         # The servers start here so a port already in use fails the start-up with its reason.
         self._start_servers()
         self._bus = bus
+        self.sources = SourceWatch(lambda: [st for _, st in bus.query("status", timeout_s=1.0, service="telemetry")
+                                            .replies])  # fmt: skip
+        self.sources.start()
 
     def _follow_pages(self) -> None:
         """Subscribe to the frame-rate keys while a page is open, and only then.
@@ -395,7 +402,10 @@ class ViewerService(Core):
         cueing = set(self._cueing)
         if self._platform is not None and self._platform.active_source:
             cueing.add(self._platform.active_source)
-        if self.operator is not None and self.operator.clients > 0:  # no page open: no scene work at all
+        page_open = self.operator is not None and self.operator.clients > 0
+        if self.sources is not None:
+            self.sources.want(page_open)
+        if self.operator is not None and page_open:  # no page open: no scene work at all
             self.operator.post(
                 Snapshot(
                     now_ns=now_ns, vehicle=vehicle, platform=self._platform, experiment=experiment,
@@ -403,6 +413,7 @@ class ViewerService(Core):
                     plot={k: np.fromiter(v, float) for k, v in self._plot.items() if k != "t"},
                     cueing_instances=tuple(sorted(cueing)),
                     events=tuple(self._events), last_action=self._last_action, driver=self._driver_text(),
+                    sources=self.sources.lines() if self.sources is not None else (),
                 )
             )  # fmt: skip
         return self.take_outputs()
@@ -518,9 +529,12 @@ class ViewerService(Core):
             "xr": self.xr.summary(),
             "cpu_percent": round(self.cpu_percent, 1),
             "cueing_instances": sorted(self._cueing),
+            "sources": list(self.sources.lines()) if self.sources is not None else [],
         }
 
     def stop(self, now_ns: int) -> list[tuple[str, Message]]:
+        if self.sources is not None:
+            self.sources.stop()
         if self.operator is not None:
             self.operator.stop()
         if self.driver is not None:

@@ -146,3 +146,15 @@ def test_the_core_survives_any_datagrams(fmt: str, items: list[tuple[bytes, int,
     assert [s.frame for s in got] == list(range(len(got))) and got  # the good packet after a silence counts
     for s in got:
         encode(s)  # every published state is a valid message
+
+
+def test_the_status_summary_names_the_source_its_packet_rate_and_what_it_lacks() -> None:
+    c = core(format="beamng")
+    zero = (0.0, 0.0, 0.0)
+    motion = spec.motionsim(zero, zero, zero, (0.0, 0.0, 1.0), zero, zero, zero)
+    c.take([dg(motion, k * 50 * MS) for k in range(10)], 450 * MS)  # 10 packets within the last second
+    summary = c.status_detail()["summary"]
+    assert summary.startswith("BeamNG Motion Sim + OutGauge · 10.0 packets/s · streaming · lacks "), summary
+    lacking = summary.split(" · lacks ")[1]
+    assert lacking.startswith(", ".join(c.missing_fields()[:3])) and "(+" in lacking  # the rest counted, not named
+    assert "steer_angle" in c.missing_fields()
