@@ -24,6 +24,7 @@ from drivesim.common.runtime import wait_until
 from drivesim.services.physics.track import study_track
 from drivesim.services.viewer.access import AccessGuard, make_token
 from drivesim.services.viewer.driver import DriverServer, scene_blob
+from drivesim.services.viewer.operator import Snapshot
 from drivesim.services.viewer.scene import COLOURS, Part, TrackScene, build_track_scene, flatten, quat_wxyz, rotate
 from drivesim.services.viewer.service import ViewerParams, ViewerService
 from drivesim.services.viewer.skew import SkewMeter
@@ -348,3 +349,14 @@ def test_https_with_the_rig_viewer_certificate_and_a_token_file(tmp_path: Path) 
             urllib.request.urlopen(urls["operator_url"].replace("https://", "http://"), timeout=5).read()
     finally:
         core.stop(0)
+
+
+def test_the_session_panel_shows_the_telemetry_source_and_its_rate(viewer: ViewerService) -> None:
+    """What the page's session panel holds (viser sends it to every page as it is)."""
+    op = viewer.operator
+    assert op is not None
+    line = "telemetry/main: BeamNG Motion Sim + OutGauge · 99.5 packets/s · streaming · lacks crashed"
+    op.post(Snapshot(now_ns=1, sources=(line,)))
+    assert wait_until(lambda: f"source: {line}" in op._md_session.content, 10.0), op._md_session.content
+    op.post(Snapshot(now_ns=10**9))  # the built-in physics: no source line
+    assert wait_until(lambda: "source:" not in op._md_session.content, 10.0), op._md_session.content
