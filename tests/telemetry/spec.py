@@ -123,7 +123,7 @@ def expect_outgauge(data: bytes) -> dict[str, Any]:
             "throttle": (v[14], EXACT), "brake": (v[15], EXACT)}  # fmt: skip
 
 
-def _lfs_axes(hd: float, p: float, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def lfs_axes(hd: float, p: float, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # Right-hand rotations about Z (heading), then the car's X (pitch), then its Y (roll).
     rz = np.array([[math.cos(hd), -math.sin(hd), 0], [math.sin(hd), math.cos(hd), 0], [0, 0, 1]])
     rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
@@ -136,7 +136,7 @@ def expect_outsim_main(m: tuple[Any, ...]) -> dict[str, Any]:
     """§3 'To the target frame': car frame X right, Y forward, Z up → x = Y, y = −X, z = Z; world
     vectors into the car frame by heading, pitch, roll; heading 0 = +Y, so ours = H + π/2."""
     w, (hd, p, r), acc, vel, pos = np.array(m[0:3]), m[3:6], np.array(m[6:9]), np.array(m[9:12]), m[12:15]
-    right, fwd, up = _lfs_axes(hd, p, r)
+    right, fwd, up = lfs_axes(hd, p, r)
     left = -right
     heading = hd + math.pi / 2
     heading = math.atan2(math.sin(heading), math.cos(heading))
