@@ -170,33 +170,49 @@ FORMATS: dict[str, tuple[Callable[[PhysicsState, int, float], list[bytes]], list
 class Run:
     name: str
     windows: dict[str, tuple[int, int]] = field(default_factory=dict)  # segment → (first, last send), ns
+    last: int = -1  # the last packet's number
+    failures: list[str] = field(default_factory=list)  # why attempts did not count
 
 
 def drive(send: Callable[[PhysicsState, int, float], None], m: Manoeuvre, run: Run, go: threading.Event,
-          stop: threading.Event) -> None:  # fmt: skip
-    """One source on a 90 Hz grid: it holds the turn's first state until the seat is armed on it
-    (arming wants a steady stream), then sends the turn and the braking segments."""
+          stop: threading.Event, first: int = 0, burst: int = 0) -> None:  # fmt: skip
+    """One source: ``burst`` packets of the turn's first state at once (see ``catch_up``), then
+    on a 90 Hz grid it holds that state until the seat is armed on it (arming wants a steady
+    stream), then sends the turn and the braking segments. ``first``: the first packet's number
+    (the physics publisher's frame id)."""
     period = 1 / RATE_HZ
-    t0 = time.monotonic()
-    k = 0
+    k = first
 
     def put(s: PhysicsState) -> None:
         nonlocal k
         send(s, k, k * period)
+        run.last = k
         k += 1
-        time.sleep(max(0.0, t0 + k * period - time.monotonic()))
+
+    for i in range(burst):
+        put(m.turn[0])
+        if i % 20 == 19:
+            time.sleep(0.002)  # leave the receiver time to read: the socket buffer stays far from full
+    t0, tick = time.monotonic(), 0
+
+    def pace() -> None:
+        nonlocal tick
+        tick += 1
+        time.sleep(max(0.0, t0 + tick * period - time.monotonic()))
 
     while not go.is_set():
         if stop.is_set():
             return
         put(m.turn[0])
+        pace()
     for segment, states in (("turn", m.turn), ("brake", m.brake)):
-        first = time.monotonic_ns()
+        begin = time.monotonic_ns()
         for s in states:
             if stop.is_set():
                 return
             put(s)
-        run.windows[segment] = (first, time.monotonic_ns())
+            pace()
+        run.windows[segment] = (begin, time.monotonic_ns())
 
 
 def expected_by_cueing(m: Manoeuvre) -> dict[str, Pose]:
@@ -274,36 +290,66 @@ def test_each_format_moves_the_seat_as_the_builtin_physics_does(rig: Rig, tmp_pa
             s = state.latest()
             return s is not None and s.msg.mode not in MOVING
 
+        high = -1  # the highest frame id the seat has had commands for
+
+        def catch_up(run: Run) -> tuple[int, int]:
+            """(first, burst) for the run's source. The platform takes a cueing instance's commands
+            only with frame ids above the highest it has had, and a new source starts its ids
+            again (a telemetry service at 0): the seat would ignore it until its ids pass the old
+            ones. The physics publisher starts above them; a telemetry source is brought past
+            them with a burst of hold packets, one frame each."""
+            if run.name == "physics":
+                return high + 1, 0
+            assert wait_until(lambda: status_of(bus, run.name) is not None, 10.0)
+            return 0, max(0, high + 1 - int(status_of(bus, run.name).detail["frame"]))
+
         def attempt(run: Run, send: Callable[[PhysicsState, int, float], None]) -> bool:
             """The run, from arming on its source to the end of braking; False if the seat did
             not follow throughout (a park or fault: on a starved machine, not this test's concern)."""
+            nonlocal high
             go, stop = threading.Event(), threading.Event()
-            thread = threading.Thread(target=drive, args=(send, m, run, go, stop), daemon=True)
+            first, burst = catch_up(run)
+            thread = threading.Thread(target=drive, args=(send, m, run, go, stop, first, burst), daemon=True)
             thread.start()
             try:
-                # A new source's frame ids start at 0 again: the platform parks by its watchdog
-                # and follows again only once armed.
+                # A new source's frame ids are not the previous source's: the platform parks by
+                # its watchdog and follows again only once armed.
                 assert wait_until(still, 20.0), state.latest()
                 arm_until_active(bus, 30.0, tick=take, reset_latched=True)
                 go.set()
                 while thread.is_alive():
                     collect()
                     thread.join(0.05)
-            except RuntimeError:  # arming refused for too long
+            except RuntimeError as exc:  # arming refused for too long
+                run.failures.append(str(exc))
                 return False
             finally:
                 stop.set()
                 thread.join(5.0)
+                if run.name == "physics":
+                    high = max(high, run.last)
+                else:
+                    assert wait_until(lambda: status_of(bus, run.name) is not None, 10.0)
+                    high = max(high, int(status_of(bus, run.name).detail["frame"]) - 1)
             if "brake" not in run.windows:
+                run.failures.append("the sender stopped early")
                 return False
             wait_until(lambda: collect() and any(t > run.windows["brake"][1] for t, _, _ in samples), 2.0)
             start, end = run.windows["turn"][0], run.windows["brake"][1]
-            return {mode for t, _, mode in samples if start <= t <= end} == {PlatformMode.ACTIVE}
+            modes = [mode.value for t, _, mode in samples if start <= t <= end]
+            if set(modes) != {"active"}:
+                run.failures.append(f"modes during the run: {sorted(set(modes))}")
+                return False
+            return True
 
         runs = [Run("physics"), *(Run(name) for name in FORMATS)]
         for run in runs:
             send = publish if run.name == "physics" else sender(run.name)
-            assert any(attempt(run, send) for _ in range(ATTEMPTS)), f"{run.name}: the seat never followed a whole run"
+            assert any(attempt(run, send) for _ in range(ATTEMPTS)), (
+                run.name,
+                "the seat never followed a whole run",
+                run.failures,
+            )
         for name in FORMATS:
             st = status_of(bus, name)
             assert st.counters.get("malformed", 0) == 0, (name, st.counters)
