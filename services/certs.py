@@ -26,6 +26,7 @@ make a second CA that would lock the host out.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import ipaddress
 import os
@@ -513,9 +514,14 @@ def cmd_check(args: argparse.Namespace) -> int:
 
         router_host = load_profile(cfg.profile).router_host
         findings.append(probe_router(folder, probe_as, cfg.zenoh.router, router_host))
+    bad = [f for f in findings if not f.ok]
+    if args.json:
+        import json
+
+        print(json.dumps({"ok": not bad, "findings": [dataclasses.asdict(f) for f in findings]}, indent=2))
+        return 1 if bad else 0
     for f in findings:
         print(f"{'ok     ' if f.ok else 'PROBLEM'} {f.identity:<11} {f.text}")
-    bad = [f for f in findings if not f.ok]
     print(f"{len(bad)} problem(s)" if bad else "all certificates are in order")
     return 1 if bad else 0
 
@@ -542,5 +548,6 @@ def register(subparsers: Any, rig_options: Callable[[argparse.ArgumentParser], N
         help="then open a TLS link to the rig's router with these certificates (the router must be up): tells a "
         "stopped router, a blocked port and certificates of another CA apart",
     )
+    check_p.add_argument("--json", action="store_true", help="print JSON (exit code 1 when any check fails)")
     rig_options(check_p)
     check_p.set_defaults(func=cmd_check)

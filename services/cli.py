@@ -11,6 +11,11 @@
 
 Every command that talks to the rig takes --config FILE (or $DRIVESIM_CONFIG), --rig NAME and
 --router ENDPOINT; with none of them you get the embedded single-machine defaults.
+
+Exit codes (README.md, "Exit codes"): 0 done; 1 the command ran and the answer is no (nothing
+live, no answer, a refusal, a failed check); 2 bad input (arguments, the rig file, a file that
+is missing or not what it should be, a part of drivesim this install left out); 3 an unexpected
+error (a bug: --log DEBUG shows the traceback); 130 interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -18,14 +23,17 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import logging
+import os
 import sys
 import tomllib
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
-from drivesim.common.config import ConfigError, RigConfig, load_rig
+from drivesim.common.config import ConfigError, RigConfig, _resolve_rig_relative_files, load_rig
 from drivesim.common.logs import setup_logging
+from drivesim.common.topics import check_name
 from drivesim.common.version import VERSION
 
 # Modules that add their own commands: each has register(subparsers, rig_options) and sets
@@ -41,6 +49,82 @@ EXTENSIONS: list[str] = [
     "drivesim.services.viewer.cli",
 ]
 
+# Which commands each of those modules adds, with their one-line help: only the module of the
+# command being run is imported, so building the parser loads no numpy, cryptography or
+# matplotlib (the box by the seat installs none of them; tests/test_cli.py checks both).
+# A module of EXTENSIONS missing here is imported for every command.
+LAZY_COMMANDS: dict[str, tuple[str, str]] = {
+    "input": ("drivesim.services.input.calibrate", "input devices: calibrate a wheel, list devices"),
+    "inspect": (
+        "drivesim.services.recorder.cli",
+        "what a recording holds: channels, counts, rates, duration, gaps",
+    ),
+    "recover": ("drivesim.services.recorder.cli", "rebuild a recording cut off by a crash into a valid MCAP"),
+    "replay": ("drivesim.services.recorder.cli", "republish a recording onto a live rig with its original timing"),
+    "export": ("drivesim.services.recorder.cli", "a recording as JSON MCAP (Foxglove) and/or one CSV per key"),
+    "experiment": (
+        "drivesim.services.experiment.console",
+        "run a participant's session (operator console) or report results",
+    ),
+    "platform": ("drivesim.services.platform.cli", "operate the motion platform (arm, park, e-stop, tune, emulate)"),
+    "cueing": ("drivesim.services.platform.cli", "choose which cueing instance the platform follows"),
+    "analyze": (
+        "drivesim.services.cueing.analyze_cli",
+        "motion-cueing fidelity of a recording: report, metrics JSON, plots",
+    ),
+    "demo": (
+        "drivesim.services.demo",
+        "run a short study session on this machine (every service, emulated platform, scripted driver)",
+    ),
+    "certs": ("drivesim.services.certs", "make and check the rig's lab CA and certificates (mutual TLS)"),
+    "view": ("drivesim.services.viewer.cli", "serve the operator's live view and the driver's view as web pages"),
+}
+
+# The extra of pyproject.toml that brings a package a lean install leaves out.
+EXTRA_OF_PACKAGE = {
+    "numpy": "pc",
+    "mcap": "pc",
+    "tqdm": "pc",
+    "sdl2": "pc",
+    "matplotlib": "reports",
+    "cryptography": "certs",
+    "viser": "viewer",
+    "websockets": "viewer",
+}
+
+# ...and for a command whose packages several extras bring, the one that brings all it needs.
+EXTRA_OF_COMMAND = {"analyze": "reports", "view": "viewer", "certs": "certs"}
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+class Parser(argparse.ArgumentParser):
+    """A usage error is one line on stderr, naming the command and where its help is."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {message} (see '{self.prog} --help')\n")
+
+
+def log_level(text: str) -> str:
+    level = text.upper()
+    if level not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a log level; one of {', '.join(LOG_LEVELS)}")
+    return level
+
+
+def missing_package_hint(exc: ModuleNotFoundError, command: str | None) -> str:
+    """What to install when a lean install lacks a package a command needs."""
+    package = (exc.name or "").split(".")[0]
+    extra = EXTRA_OF_PACKAGE.get(package)
+    if extra is not None:
+        extra = EXTRA_OF_COMMAND.get(command or "", extra)
+    if extra is None:
+        return f"cannot import {exc.name!r}: {exc}"
+    return (
+        f"this needs {package}, which this install leaves out (a lean install, docs/box.md); "
+        f"install it with: pip install 'drivesim[{extra}]'"
+    )
+
 
 def rig_options(p: argparse.ArgumentParser) -> None:
     """Add --config, --rig and --router to a command that talks to the rig."""
@@ -55,7 +139,60 @@ def rig_options(p: argparse.ArgumentParser) -> None:
 
 def load_config(args: argparse.Namespace) -> RigConfig:
     """The rig config for a command with rig_options."""
-    return load_rig(args.config).with_overrides(rig=args.rig, router=args.router)
+    cfg = load_rig(args.config)
+    try:
+        return cfg.with_overrides(rig=args.rig, router=args.router)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # a name check: only --rig is a name here
+        raise ConfigError(str(exc), "--rig") from None
+
+
+def check_service_tables(cfg: RigConfig, also: Sequence[str] = ()) -> None:
+    """A [services.NAME] table of a service nobody runs is a typo until shown otherwise: the
+    registered services, the profile's and ``also`` (a lab's own core) are known."""
+    from drivesim.services.launcher import load_profile
+    from drivesim.services.registry import SERVICES
+
+    unknown = [name for name in cfg.services if name not in SERVICES and name not in also]
+    if unknown:
+        known = set(SERVICES) | set(also) | {p.service for p in load_profile(cfg.profile).processes}
+        for name in unknown:
+            if name not in known:
+                raise ConfigError(
+                    f"no service named {name!r}; known: {', '.join(sorted(known))}",
+                    f"services.{name}",
+                    cfg.source,
+                    cfg.locate(f"services.{name}"),
+                )
+
+
+def checked_overrides(core_cls: Any, cfg: RigConfig, items: Sequence[str]) -> dict[str, Any]:
+    """--set KEY=VALUE items, validated with the rig file's table (see check_params)."""
+    overrides: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"expected KEY=VALUE, got {item!r}", "--set")
+        overrides[key.strip()] = parse_value(value.strip())
+    check_params(core_cls, cfg, overrides, lambda key: f"--set {key}")
+    return overrides
+
+
+def check_params(core_cls: Any, cfg: RigConfig, overrides: dict[str, Any], blame: Any) -> None:
+    """Validate a service's rig-file table, then that table with command-line ``overrides``: an
+    error in the file names the file and line, one in an override names ``blame(key)``, the
+    option it came from (a cross-field rule broken by an override blames ``blame('')``)."""
+    where = f"services.{core_cls.service}"
+    table = cfg.service_table(core_cls.service)
+    try:
+        core_cls.params_type.from_mapping(table, where=where)
+    except ConfigError as exc:
+        raise cfg.error(exc) from None
+    try:
+        core_cls.params_type.from_mapping({**table, **overrides})
+    except ConfigError as exc:
+        raise ConfigError(exc.reason, blame(exc.key)) from None
 
 
 def parse_value(text: str) -> Any:
@@ -66,8 +203,21 @@ def parse_value(text: str) -> Any:
         return text  # a bare word is a string
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+def chosen_command(argv: Sequence[str]) -> str | None:
+    """The command word of a command line (the first word that is not a global option)."""
+    words = iter(argv)
+    for word in words:
+        if word == "--log":
+            next(words, None)
+        elif not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The whole parser. With ``argv`` only the module of the command it names is imported;
+    the other extension commands are listed with their help and nothing else."""
+    parser = Parser(
         prog="drivesim",
         description="Research driving simulator: services over Zenoh (input, physics, cueing, platform, "
         "experiment, recorder).",
@@ -76,7 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"drivesim {VERSION}")
     parser.add_argument(
-        "--log", metavar="LEVEL", help="log level (DEBUG, INFO, WARNING); default $DRIVESIM_LOG or INFO"
+        "--log",
+        metavar="LEVEL",
+        type=log_level,
+        help="log level (DEBUG, INFO, WARNING, ERROR); default $DRIVESIM_LOG or INFO",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
@@ -88,7 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     rig_options(p)
 
     p = sub.add_parser("run", help="run one service in this process")
-    p.add_argument("service", help="service name (see 'drivesim run --list') or module:Class")
+    p.add_argument("service", nargs="?", help="service name (see 'drivesim run --list') or module:Class")
+    p.add_argument("--list", action="store_true", help="list the registered services and exit")
     p.add_argument("--instance", default="main", help="instance name (default: main)")
     p.add_argument(
         "--mode", choices=["peer", "client"],
@@ -114,7 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rig_options(p)
 
-    p = sub.add_parser("status", help="list live services (from liveliness) with their status")
+    p = sub.add_parser(
+        "status",
+        help="list live services (from liveliness) with their status",
+        description="Exit code 1 when no service is live (with or without --json).",
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers (default 2)")
     rig_options(p)
@@ -127,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("config", help="show the effective configuration")
     p.add_argument("action", choices=["show"])
-    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--json", action="store_true", help="print JSON (the TOML output is itself a rig file)")
     rig_options(p)
 
     p = sub.add_parser("schemas", help="print the JSON Schema of every message type")
@@ -135,24 +293,66 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("docs", help="regenerate the key/message table and schemas in docs/ from the registry")
     p.add_argument("--write", metavar="DOCS_DIR", default="docs", help="the docs folder (default: ./docs)")
 
+    wanted = chosen_command(argv) if argv is not None else None
+    lazy_modules = {module for module, _help in LAZY_COMMANDS.values()}
     for module_name in EXTENSIONS:
-        importlib.import_module(module_name).register(sub, rig_options)
+        if module_name not in lazy_modules:
+            importlib.import_module(module_name).register(sub, rig_options)
+    for module_name in dict.fromkeys(module for module, _help in LAZY_COMMANDS.values()):
+        if argv is None or LAZY_COMMANDS.get(wanted or "", ("",))[0] == module_name:
+            importlib.import_module(module_name).register(sub, rig_options)
+    for name, (_module, help_text) in LAZY_COMMANDS.items():
+        if name not in sub.choices:
+            sub.add_parser(name, help=help_text, add_help=False)  # listed only: never the one parsed
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
+    sys.exit(run_command(list(sys.argv[1:] if argv is None else argv)))
+
+
+def run_command(argv: list[str]) -> int:
+    """Parse and run one command line; every error a user can cause is one line on stderr."""
+    try:
+        args = build_parser(argv).parse_args(argv)
+    except ModuleNotFoundError as exc:  # the command's module needs an extra this install lacks
+        command = chosen_command(argv)
+        print(f"drivesim {command}: {missing_package_hint(exc, command)}", file=sys.stderr)
+        return 2
+    env_level = os.environ.get("DRIVESIM_LOG", "")
+    if args.log is None and env_level and env_level.upper() not in LOG_LEVELS:
+        print(f"drivesim: $DRIVESIM_LOG: {env_level!r} is not a log level; one of {', '.join(LOG_LEVELS)}",
+              file=sys.stderr)  # fmt: skip
+        return 2
     setup_logging(f"drivesim-{args.command}", args.log)
     try:
         handler = getattr(args, "func", None) or COMMANDS[args.command]
-        code = handler(args)
+        return int(handler(args))
     except ConfigError as exc:
         print(f"drivesim: {exc}", file=sys.stderr)
-        code = 2
+        return 2
     except LookupError as exc:
         print(f"drivesim: {exc.args[0] if exc.args else exc}", file=sys.stderr)
-        code = 2
-    sys.exit(code)
+        return 2
+    except ModuleNotFoundError as exc:
+        print(f"drivesim {args.command}: {missing_package_hint(exc, args.command)}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file or folder named on the command line (or in the rig file)
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"drivesim {args.command}: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:
+        if logging.getLogger().isEnabledFor(logging.DEBUG):
+            raise
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        print(
+            f"drivesim {args.command}: unexpected {type(exc).__name__}: {text} "
+            "(a bug: run with --log DEBUG for the traceback, and report it)",
+            file=sys.stderr,
+        )
+        return 3
 
 
 # ---------------------------------------------------------------- commands
@@ -163,6 +363,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     cfg = load_config(args)
     profile = load_profile(args.profile or cfg.profile)
+    check_service_tables(cfg, also=[p.service for p in profile.processes])
     return Launcher(profile, cfg, args.config, host=args.host).run()
 
 
@@ -172,15 +373,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     from drivesim.common.runtime import build_core, run_core
     from drivesim.services.registry import load_core_class
 
+    if args.list:
+        from drivesim.services.registry import SERVICES as registered
+
+        for name, path in sorted(registered.items()):
+            print(f"{name:<12} {path}")
+        return 0
+    if not args.service:
+        raise ConfigError("name a service (drivesim run --list shows them) or give module:Class", "run")
     tighten_timer_slack()  # before any thread starts, so all of them inherit it
     cfg = load_config(args)
     core_cls = load_core_class(args.service)
-    overrides = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--set needs KEY=VALUE, got {item!r}")
-        overrides[key.strip()] = parse_value(value.strip())
+    check_service_tables(cfg, also=[core_cls.service])
+    overrides = checked_overrides(core_cls, cfg, args.set)
+    try:
+        check_name(args.instance, "instance")
+    except ValueError as exc:
+        raise ConfigError(str(exc), "--instance") from None
     core = build_core(core_cls, cfg, args.instance, overrides)
     setup_logging(f"{core.service}/{core.instance}", args.log)
     role = args.mode or cfg.zenoh.mode
@@ -257,7 +466,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         )
     if args.json:
         print(json.dumps(rows, indent=2))
-        return 0
+        return 0 if rows else 1
     if not rows:
         print(f"no live services on rig {bus.rig}")
         return 1
@@ -275,12 +484,19 @@ def cmd_params(args: argparse.Namespace) -> int:
     from drivesim.common.messages import ControlRequest
 
     service, _, instance = args.target.partition("/")
+    try:
+        check_name(service, "service")
+        check_name(instance or "main", "instance")
+    except ValueError as exc:
+        raise ConfigError(str(exc), args.target) from None
     values: dict[str, Any] = {}
     for item in args.values:
         key, sep, value = item.partition("=")
-        if not sep:
+        if not sep or not key.strip():
             raise ConfigError(f"expected KEY=VALUE, got {item!r}")
         values[key.strip()] = parse_value(value.strip())
+    if args.action == "get" and values:
+        raise ConfigError("params get takes no KEY=VALUE (did you mean params set?)")
     if args.action == "set" and not values:
         raise ConfigError("params set needs at least one KEY=VALUE")
     op = "params.get" if args.action == "get" else "params.set"
@@ -307,55 +523,51 @@ def cmd_params(args: argparse.Namespace) -> int:
 def cmd_config(args: argparse.Namespace) -> int:
     from drivesim.common.runtime import build_core
     from drivesim.services.launcher import load_profile
-    from drivesim.services.registry import SERVICES, load_core_class
+    from drivesim.services.registry import load_core_class
 
     cfg = load_config(args)
     profile = load_profile(cfg.profile)
-    effective = cfg.as_dict()
+    check_service_tables(cfg, also=[p.service for p in profile.processes])
     # Every service the profile runs, and any the file configures, with defaults filled in.
-    names = sorted({p.service for p in profile.processes} | set(cfg.services))
+    names = sorted({p.service for p in profile.processes if not p.core} | set(cfg.services))
     services: dict[str, Any] = {}
     for name in names:
-        if name not in SERVICES:
-            raise ConfigError(f"unknown service {name!r}; known: {', '.join(sorted(SERVICES)) or 'none'}")
-        services[name] = build_core(load_core_class(name), cfg, "main").params.as_dict()
-    effective["services"] = services
-    effective["source"] = cfg.source
+        try:
+            core_cls = load_core_class(name)
+        except LookupError:
+            services[name] = cfg.service_table(name)  # a lab's own core, by module:Class in the profile
+            continue
+        services[name] = build_core(core_cls, cfg, "main").params.as_dict()
+    # A relative path the file did not set (a default such as the recorder's ./runs/) is relative
+    # to where drivesim starts; written out absolute, the output means the same wherever it is saved.
+    _resolve_rig_relative_files(services, Path.cwd())
+    effective = effective_rig(cfg, services)
     if args.json:
-        print(json.dumps(effective, indent=2))
+        print(json.dumps({**effective, "source": cfg.source}, indent=2))
     else:
-        print(f"# effective configuration (from {cfg.source})")
-        print(_to_toml(effective))
+        print(f"# effective configuration (from {cfg.source}); a rig file as it stands")
+        print(to_toml(effective), end="")
     return 0
 
 
-def _to_toml(data: dict[str, Any]) -> str:
-    """Enough TOML for the config: scalars and lists at top, one table per nested dict."""
-    lines: list[str] = []
+def effective_rig(cfg: RigConfig, services: dict[str, Any]) -> dict[str, Any]:
+    """The configuration as a rig file's tables: read back, it gives the same configuration."""
+    zenoh = cfg.as_dict()["zenoh"]
+    if not zenoh["certs"]:
+        del zenoh["certs"]  # an empty folder is not a valid value in a rig file: absent is unsecured
+    return {
+        "rig": cfg.rig,
+        "profile": cfg.profile,
+        "zenoh": zenoh,
+        "hosts": dict(cfg.hosts),
+        "services": services,
+    }
 
-    def scalar(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, (int, float)):
-            return repr(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(scalar(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{k} = {scalar(x)}" for k, x in v.items()) + " }"
-        return json.dumps(str(v))
 
-    def table(prefix: str, d: dict[str, Any]) -> None:
-        nested = {k: v for k, v in d.items() if isinstance(v, dict) and v}
-        flat = {k: v for k, v in d.items() if k not in nested}
-        if prefix and flat:
-            lines.append(f"\n[{prefix}]")
-        for k, v in flat.items():
-            lines.append(f"{k} = {scalar(v)}")
-        for k, v in nested.items():
-            table(f"{prefix}.{k}" if prefix else k, v)
+def to_toml(data: dict[str, Any]) -> str:
+    import tomli_w
 
-    table("", data)
-    return "\n".join(lines).strip() + "\n"
+    return tomli_w.dumps(data)
 
 
 def cmd_schemas(args: argparse.Namespace) -> int:
@@ -368,7 +580,10 @@ def cmd_schemas(args: argparse.Namespace) -> int:
 def cmd_docs(args: argparse.Namespace) -> int:
     from drivesim.common.reference import write_docs
 
-    written = write_docs(Path(args.write))
+    folder = Path(args.write)
+    if not folder.is_dir():
+        raise ConfigError(f"no such folder: {folder} (run from the repository, or name the docs folder)", "--write")
+    written = write_docs(folder)
     for path in written:
         print(f"updated {path}")
     if not written:

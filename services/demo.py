@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
+import json
 import random
 import signal
 import socket
@@ -22,8 +24,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from drivesim.common.config import ConfigError
+from drivesim.common.config import ConfigError, RigConfig
 from drivesim.common.messages import ControlRequest
+from drivesim.common.topics import check_name
 
 SERVICES = ("emulator", "platform", "physics", "input", "cueing", "recorder")
 SSQ_ITEMS = 16
@@ -42,6 +45,10 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
     p.add_argument("--seed", type=int, default=1, help="seed for the made-up SSQ answers (default 1)")
     p.add_argument("--rig", help="rig name (default: 'default', or 'demo' when another rig holds port 7447)")
     p.add_argument("--router", metavar="ENDPOINT", help="router endpoint (default tcp/127.0.0.1:7447 if free)")
+    p.add_argument(
+        "--json", action="store_true",
+        help="print only the closing summary on stdout, as JSON (the progress goes to stderr)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_demo)
 
 
@@ -85,8 +92,8 @@ def _rig_file(out: Path, rig: str, router: str) -> Path:
     return path
 
 
-def _say(text: str) -> None:
-    print(f"[demo] {text}", flush=True)
+def _say(text: str, file: Any = None) -> None:
+    print(f"[demo] {text}", flush=True, file=file or sys.stdout)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -95,6 +102,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from drivesim.common.runtime import wait_until
     from drivesim.services.experiment.protocol import load_protocol
 
+    RigConfig().with_overrides(router=args.router)  # a bad --router is refused before anything starts
+    try:
+        check_name(args.rig or "default", "rig")
+    except ValueError as exc:
+        raise ConfigError(str(exc), "--rig") from None
+    protocol = load_protocol(args.protocol)
+    # With --json stdout carries only the summary: the progress, the console, the report and the
+    # analysis print to stderr.
+    children_out = sys.stderr if args.json else None
+    say = functools.partial(_say, file=children_out)
     out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     if args.router:
@@ -103,18 +120,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
         router = "tcp/127.0.0.1:7447"
     else:
         router = f"tcp/127.0.0.1:{_free_port()}"
-        _say(f"port 7447 is taken (another rig is running?); this demo uses {router}")
+        say(f"port 7447 is taken (another rig is running?); this demo uses {router}")
     rig = args.rig or ("default" if router.endswith(":7447") else "demo")
     rig_path = _rig_file(out, rig, router)
-    protocol = load_protocol(args.protocol)
     answers = out / "answers.txt"
     # One set of answers per questionnaire step, and a spare set in case a crash adds one.
     write_answers(answers, sum(1 for s in protocol.steps if s.is_questionnaire) + 1, args.seed)
     cli = [sys.executable, "-m", "drivesim.services.cli"]
     common = ["--config", str(rig_path)]
     log_file = (out / "services.log").open("w")
-    _say(f"everything goes to {out}; service logs in services.log")
-    _say("starting the embedded default: router, " + ", ".join(SERVICES))
+    say(f"everything goes to {out}; service logs in services.log")
+    say("starting the embedded default: router, " + ", ".join(SERVICES))
     launcher = subprocess.Popen([*cli, "up", *common], stdout=log_file, stderr=subprocess.STDOUT)
     cfg = load_rig(rig_path)
     try:
@@ -128,28 +144,34 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
             if not wait_until(live, 60.0, interval_s=0.5):
                 raise ConfigError(f"not every service came up within 60 s; see {out}/services.log")
-            _say("all services are up; the scripted driver takes the wheel when the protocol releases the car")
+            say("all services are up; the scripted driver takes the wheel when the protocol releases the car")
             code = subprocess.call(
                 [
                     *cli, "experiment", "run", "--participant", args.participant, "--protocol", args.protocol,
                     "--answers", str(answers), "--results", str(out / "results"), "--new-session", *common,
-                ]
+                ],
+                stdout=children_out,
             )  # fmt: skip
             if code != 0:
-                _say(f"the experiment ended with code {code}")
+                say(f"the experiment ended with code {code}")
             res = bus.query("control", ControlRequest(op="stop", origin="drivesim demo"), service="recorder")
             if not res.replies or not res.replies[0][1].ok:
-                _say(f"the recorder did not confirm the stop: {res.replies or res.errors}")
+                say(f"the recorder did not confirm the stop: {res.replies or res.errors}")
             st = bus.query("status", service="recorder").replies
             files = [Path(f) for f in (st[0][1].detail.get("files", []) if st else [])]
         recordings = [f for f in files if f.suffix == ".mcap" and f.exists()] or sorted(
             (out / "recordings").glob("**/*.mcap")
         )
-        _say("writing the SSQ report")
-        subprocess.call([*cli, "experiment", "report", str(out / "results"), "--out", str(out / "report")])
+        say("writing the SSQ report")
+        subprocess.call(
+            [*cli, "experiment", "report", str(out / "results"), "--out", str(out / "report")], stdout=children_out
+        )
         if recordings:
-            _say(f"analysing the motion cueing of {recordings[-1].name}")
-            subprocess.call([*cli, "analyze", str(recordings[-1]), "--out", str(out / "fidelity"), "--no-progress"])
+            say(f"analysing the motion cueing of {recordings[-1].name}")
+            subprocess.call(
+                [*cli, "analyze", str(recordings[-1]), "--out", str(out / "fidelity"), "--no-progress"],
+                stdout=children_out,
+            )
     finally:
         if launcher.poll() is None:
             launcher.send_signal(signal.SIGINT)
@@ -158,8 +180,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if launcher.poll() is None:
             launcher.kill()
         log_file.close()
-    print()
-    print("drivesim demo finished. Where everything is:")
     rows = [
         ("recording", ", ".join(str(r) for r in recordings) or "none (see services.log)"),
         ("results", str(out / "results")),
@@ -168,6 +188,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
         ("cueing analysis", str(out / "fidelity" / "fidelity.md")),
         ("service logs", str(out / "services.log")),
     ]
+    if args.json:
+        summary: dict[str, Any] = {
+            "recordings": [str(r) for r in recordings],
+            "results": str(out / "results"),
+            "ssq_report": str(out / "report" / "report.md"),
+            "ssq_figures": [str(p) for p in sorted((out / "report").glob("*.png"))],
+            "cueing_analysis": str(out / "fidelity" / "fidelity.md"),
+            "service_logs": str(out / "services.log"),
+            "experiment_exit_code": code,
+        }
+        print(json.dumps(summary, indent=2))
+        return 0 if code == 0 else code
+    print()
+    print("drivesim demo finished. Where everything is:")
     for name, where in rows:
         print(f"  {name:<16} {where}")
     return 0 if code == 0 else code

@@ -596,19 +596,22 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     from drivesim.common.config import ConfigError
+    from drivesim.services.recorder.cli import need_recording, reading
 
     path: Path = args.file
-    if not path.is_file():
-        raise ConfigError(f"no such recording: {path}")
+    need_recording(path)
     if not (args.rate > 0 and args.max_lag >= 0 and args.min_event >= 0):
         raise ConfigError("--rate must be > 0, --max-lag and --min-event ≥ 0")
     out = args.out or path.with_name(path.name.removesuffix(".mcap") + ".fidelity")
     th = Thresholds(args.sf_threshold, args.yaw_threshold, args.tilt_rate_threshold, args.min_event)
     try:
-        doc = run_analysis(path, out, th, args.rate, args.max_lag, not args.no_progress and sys.stderr.isatty())
-    except ValueError as exc:
+        with reading(path):
+            doc = run_analysis(path, out, th, args.rate, args.max_lag, not args.no_progress and sys.stderr.isatty())
+    except ConfigError:
+        raise
+    except ValueError as exc:  # the recording lacks what the analysis needs: bad input
         print(f"drivesim analyze: {exc}", file=sys.stderr)
-        return 1
+        return 2
     print(terminal_table(doc["_results"]))
     if doc["side_by_side"] is not None:
         print(f"side by side: {', '.join(doc['side_by_side']['instances'])}")

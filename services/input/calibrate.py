@@ -248,26 +248,34 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_devices(args: argparse.Namespace) -> int:
     import glob
+    import json
     import os
 
     from drivesim.services.input.evdev_backend import device_name
     from drivesim.services.input.sdl_backend import joystick_names
 
-    print("SDL joysticks:")
-    for i, name in enumerate(joystick_names()):
-        print(f"  {i}: {name}")
-    print("evdev nodes:")
+    evdev: list[dict[str, str]] = []
     for path in sorted(glob.glob("/dev/input/event*")):
         try:
             fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
         except OSError as exc:
-            print(f"  {path}: {exc.strerror}")
+            evdev.append({"path": path, "error": exc.strerror or str(exc)})
             continue
         try:
-            print(f"  {path}: {device_name(fd)}")
+            evdev.append({"path": path, "name": device_name(fd)})
         finally:
             os.close(fd)
-    print(f"shipped profiles: {', '.join(shipped_profiles())}")
+    found = {"sdl_joysticks": list(joystick_names()), "evdev": evdev, "shipped_profiles": shipped_profiles()}
+    if args.json:
+        print(json.dumps(found, indent=2))
+        return 0
+    print("SDL joysticks:")
+    for i, name in enumerate(found["sdl_joysticks"]):
+        print(f"  {i}: {name}")
+    print("evdev nodes:")
+    for node in evdev:
+        print(f"  {node['path']}: {node.get('name', node.get('error'))}")
+    print(f"shipped profiles: {', '.join(found['shipped_profiles'])}")
     return 0
 
 
@@ -281,4 +289,5 @@ def register(subparsers: Any, rig_options: Callable[[argparse.ArgumentParser], N
     c.add_argument("--out", help="file to write (default: NAME.toml here)")
     c.set_defaults(func=cmd_calibrate)
     d = sub.add_parser("devices", help="list SDL joysticks, evdev nodes and the shipped profiles")
+    d.add_argument("--json", action="store_true", help="print JSON")
     d.set_defaults(func=cmd_devices)

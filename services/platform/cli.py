@@ -65,7 +65,7 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
 
     q = ops.add_parser("tune", help="write servo tuning to the SMC3 firmware (seat must be silent or parked)")
     q.add_argument("--instance", default="main")
-    q.add_argument("--motors", default="1,2,3", help="which motors, e.g. 1,2 (default all)")
+    q.add_argument("--motors", type=_motors, default=[1, 2, 3], help="which motors, e.g. 1,2 (default all)")
     for key in ("kp", "ki", "kd"):
         q.add_argument(f"--{key}", type=float, help=f"PID {key[1].upper()} gain")
     for key, what in (
@@ -95,7 +95,29 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
     u.add_argument("name", help="cueing instance name, e.g. study or classical")
     u.add_argument("--platform", dest="instance", default="main", help="platform instance (default main)")
     rig_options(u)
-    u.set_defaults(func=lambda a: _ask(a, "use", {"instance": a.name}))
+    u.set_defaults(func=_use)
+
+
+def _use(args: argparse.Namespace) -> int:
+    from drivesim.common.config import ConfigError
+    from drivesim.common.topics import check_name
+
+    try:
+        check_name(args.name, "cueing instance")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return _ask(args, "use", {"instance": args.name})
+
+
+def _motors(text: str) -> list[int]:
+    """--motors 1,3: the SMC3 drives motors 1 to 3."""
+    try:
+        motors = [int(m) for m in text.split(",") if m.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of motor numbers like 1,2,3") from None
+    if not motors or any(m not in (1, 2, 3) for m in motors):
+        raise argparse.ArgumentTypeError(f"{text!r}: the motors are 1, 2 and 3")
+    return motors
 
 
 def _reconnect(args: argparse.Namespace) -> int:
@@ -120,13 +142,20 @@ def _tune(args: argparse.Namespace) -> int:
         v = getattr(args, key)
         if v is not None:
             values[key] = v
-    values["motors"] = [int(m) for m in args.motors.split(",") if m.strip()]
+    values["motors"] = args.motors
     values["save"] = args.save
     return _ask(args, "tune", values)
 
 
 def _emulate(args: argparse.Namespace) -> int:
-    from drivesim.services.platform.emulator import main
+    import functools
+
+    from drivesim.services.cli import Parser
+    from drivesim.services.platform.emulator import build_arg_parser, main
 
     rest = [a for a in args.rest if a != "--"]
+    # The emulator's own parser, checked first with drivesim's one-line usage errors.
+    check = build_arg_parser()
+    check.error = functools.partial(Parser.error, check)
+    check.parse_args(rest)
     return main(rest)

@@ -3,17 +3,24 @@
 drivesim inspect FILE [--json]
 drivesim recover FILE [-o OUT]
 drivesim replay FILE [--speed X] [--only KEYS] [--replace SERVICES] [--rig NAME]
-drivesim export FILE [--json OUT.mcap] [--csv DIR]
+drivesim export FILE [--mcap OUT.mcap] [--csv DIR]
+
+A file that is missing or not an MCAP recording is refused in one line, exit code 2; so is a
+recording the reader cannot read (then ``drivesim recover`` may rebuild it).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import struct
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # every MCAP file, a recording cut off by a crash included, starts with it
 
 
 def _list(text: str | None) -> list[str] | None:
@@ -52,37 +59,65 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
         help="wait up to S seconds for subscribers on the replayed keys before starting (default 2)",
     )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
     rig_options(p)
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("export", help="a recording as JSON MCAP (Foxglove) and/or one CSV per key")
     p.add_argument("file", type=Path)
-    p.add_argument("--json", dest="json_out", type=Path, metavar="OUT.mcap", help="write an MCAP with JSON messages")
+    p.add_argument(
+        "--mcap", dest="json_out", type=Path, metavar="OUT.mcap",
+        help="write an MCAP with JSON messages and their JSON Schemas (Foxglove reads it)",
+    )  # fmt: skip
+    p.add_argument("--json", dest="json_out_old", type=Path, metavar="OUT.mcap", help=argparse.SUPPRESS)
     p.add_argument("--csv", dest="csv_dir", type=Path, metavar="DIR", help="write one CSV per key into DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_export)
 
 
-def _need_file(path: Path) -> None:
+def need_recording(path: Path) -> None:
+    """Refuse, in one line, a path that is not a file or not an MCAP recording."""
     from drivesim.common.config import ConfigError
 
     if not path.is_file():
-        raise ConfigError(f"no such recording: {path}")
+        raise ConfigError(f"no such recording: {path}" + (" (a folder)" if path.is_dir() else ""))
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from None
+    if head != MCAP_MAGIC:
+        raise ConfigError(f"{path} is not an MCAP recording (it does not start with MCAP's magic bytes)")
+
+
+@contextlib.contextmanager
+def reading(path: Path) -> Iterator[None]:
+    """A recording the MCAP reader chokes on is bad input, with the way out, not a traceback."""
+    from mcap.exceptions import McapError
+
+    from drivesim.common.config import ConfigError
+
+    try:
+        yield
+    except (McapError, struct.error, EOFError) as exc:
+        raise ConfigError(
+            f"cannot read {path}: {type(exc).__name__}: {exc}; if the recorder crashed, run: drivesim recover {path}"
+        ) from None
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     from drivesim.services.recorder.summary import render, render_json, summarize
 
-    _need_file(args.file)
+    need_recording(args.file)
     try:
         summary = summarize(args.file)
     except Exception as exc:  # the reader raises several types for damaged files
         print(
-            f"drivesim: cannot read {args.file}: {type(exc).__name__}: {exc}\n"
-            f"  if the recorder crashed, run: drivesim recover {args.file}",
+            f"drivesim: cannot read {args.file}: {type(exc).__name__}: {exc}; "
+            f"if the recorder crashed, run: drivesim recover {args.file}",
             file=sys.stderr,
         )
-        return 1
+        return 2
     print(render_json(summary) if args.json else render(summary))
     return 0
 
@@ -90,7 +125,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def cmd_recover(args: argparse.Namespace) -> int:
     from drivesim.services.recorder.recover import RecoverError, recover
 
-    _need_file(args.file)
+    need_recording(args.file)
     try:
         report = recover(args.file, args.output, progress=_progress(args))
     except RecoverError as exc:
@@ -114,8 +149,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from drivesim.services.cli import tool_bus
     from drivesim.services.recorder.replay import ReplayError, replay
 
-    _need_file(args.file)
-    with tool_bus(args) as bus:
+    need_recording(args.file)
+    with tool_bus(args) as bus, reading(args.file):
         try:
             report = replay(
                 args.file,
@@ -131,6 +166,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
             return 2
     for key in report.unmatched:
         print(f"note: nobody subscribed to {key} when the replay started", file=sys.stderr)
+    if args.json:
+        summary = {
+            "file": str(args.file),
+            "rig": bus.rig,
+            "messages": report.messages,
+            "keys": sorted(report.keys),
+            "unmatched": sorted(report.unmatched),
+            "span_s": report.span_s,
+            "duration_s": report.duration_s,
+            "max_late_s": report.max_late_s,
+        }
+        print(json.dumps(summary, indent=2))
+        return 0
     print(
         f"replayed {report.messages} messages on {len(report.keys)} keys onto rig {bus.rig}: "
         f"{report.span_s:.3f} s of recording in {report.duration_s:.3f} s "
@@ -143,13 +191,25 @@ def cmd_export(args: argparse.Namespace) -> int:
     from drivesim.common.config import ConfigError
     from drivesim.services.recorder.export import to_csv, to_json_mcap
 
-    _need_file(args.file)
+    if args.json_out_old is not None:
+        if args.json_out is not None:
+            raise ConfigError("give the output file once: --mcap OUT.mcap (--json is its old name)")
+        print("drivesim export: --json OUT.mcap is now --mcap OUT.mcap (--json will go)", file=sys.stderr)
+        args.json_out = args.json_out_old
+    need_recording(args.file)
     if args.json_out is None and args.csv_dir is None:
-        raise ConfigError("export needs --json OUT.mcap and/or --csv DIR")
+        raise ConfigError("export needs --mcap OUT.mcap and/or --csv DIR")
+    for out in (args.json_out, args.csv_dir):
+        if out is not None and out.resolve() == args.file.resolve():
+            raise ConfigError(f"{out} is the recording itself; name another output")
     if args.json_out is not None:
-        n = to_json_mcap(args.file, args.json_out, progress=_progress(args))
+        with reading(args.file):
+            n = to_json_mcap(args.file, args.json_out, progress=_progress(args))
         print(f"wrote {args.json_out}: {n} JSON messages")
     if args.csv_dir is not None:
-        files = to_csv(args.file, args.csv_dir, progress=_progress(args))
+        if args.csv_dir.exists() and not args.csv_dir.is_dir():
+            raise ConfigError(f"{args.csv_dir} is a file, not a folder", "--csv")
+        with reading(args.file):
+            files = to_csv(args.file, args.csv_dir, progress=_progress(args))
         print(f"wrote {len(files)} CSV files into {args.csv_dir}")
     return 0

@@ -69,7 +69,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     from drivesim.common.clock import SystemClock
     from drivesim.common.config import ConfigError
     from drivesim.common.runtime import ServiceShell, build_core, install_stop_signals
-    from drivesim.services.cli import load_config
+    from drivesim.services.cli import check_params, load_config
     from drivesim.services.viewer.service import ViewerService
 
     cfg = load_config(args)
@@ -84,6 +84,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         if not cfg.zenoh.certs:
             raise ConfigError("--https serves the rig's viewer certificate: it needs [zenoh] certs in the rig file")
         overrides["tls_certs"] = cfg.zenoh.certs
+    flags = {"tls_certs": "--https"}
+    check_params(ViewerService, cfg, overrides, lambda key: flags.get(key, "--" + key.replace("_", "-")) if key else "")
     core = build_core(ViewerService, cfg, args.instance, overrides)
     assert isinstance(core, ViewerService)
     with Bus.open(cfg, args.mode or cfg.zenoh.mode) as bus:
