@@ -332,7 +332,11 @@ def run_command(argv: list[str]) -> int:
         print(f"drivesim: {exc}", file=sys.stderr)
         return 2
     except LookupError as exc:
-        print(f"drivesim: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+        cause = exc.__context__  # a service's module that needs a package this install lacks
+        if isinstance(cause, ModuleNotFoundError) and (cause.name or "").split(".")[0] in EXTRA_OF_PACKAGE:
+            print(f"drivesim {args.command}: {missing_package_hint(cause, args.command)}", file=sys.stderr)
+        else:
+            print(f"drivesim: {exc.args[0] if exc.args else exc}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as exc:
         print(f"drivesim {args.command}: {missing_package_hint(exc, args.command)}", file=sys.stderr)
