@@ -23,7 +23,7 @@ import pytest
 from drivesim.common.config import load_rig
 from drivesim.services import cli
 
-from .conftest import Rig, child_env
+from .conftest import Rig, child_env, free_port
 
 REPO = Path(__file__).resolve().parent.parent
 RECORDING = REPO / "tests" / "data" / "process_replay.mcap"
@@ -297,18 +297,23 @@ def test_each_lazy_command_gets_its_real_parser(command: str) -> None:
     assert any("-h" in a.option_strings for a in sub.choices[command]._actions)
 
 
-def test_a_command_whose_extra_is_missing_says_what_to_install(files: Path) -> None:
-    """numpy blocked in a fresh interpreter, as on a box: analyze names the extra that brings it."""
+@pytest.mark.parametrize(
+    ("argv", "extra"),
+    [(["analyze", str(RECORDING)], "reports"), (["run", "physics"], "pc"), (["view"], "viewer")],
+    ids=["analyze", "run physics", "view"],
+)
+def test_a_command_whose_extra_is_missing_says_what_to_install(argv: list[str], extra: str, files: Path) -> None:
+    """numpy blocked in a fresh interpreter, as on a box: the command names the extra that brings it
+    (tests/test_box_install.py sees the same on a real core install)."""
     code = (
         "import sys\nsys.modules['numpy'] = None\n"  # any import of numpy now fails
-        "from drivesim.services.cli import main\n"
-        f"main(['analyze', {str(RECORDING)!r}])\n"
+        f"from drivesim.services.cli import main\nmain({argv!r})\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=child_env(), cwd=files)
     assert done.returncode == 2
     assert done.stderr.strip().splitlines() == [
-        "drivesim analyze: this needs numpy, which this install leaves out (a lean install, docs/box.md); "
-        "install it with: pip install 'drivesim[reports]'"
+        f"drivesim {argv[0]}: this needs numpy, which this install leaves out (a lean install, docs/box.md); "
+        f"install it with: pip install 'drivesim[{extra}]'"
     ]
 
 
@@ -457,3 +462,40 @@ def test_exit_codes_are_documented_in_the_readme() -> None:
     section = readme.split("## Exit codes", 1)[1].split("\n## ", 1)[0]
     for code in ("0", "1", "2", "3", "130"):
         assert f"| {code} |" in section
+
+
+DEMO_PROTOCOL = """\
+name = "tiny"
+description = "3 s familiarisation and a final SSQ"
+
+[[phase]]
+name = "familiarise"
+kind = "familiarise"
+duration_s = 3.0
+car = "hold"
+platform = "hold"
+
+[[phase]]
+name = "post"
+kind = "post_exposure"
+location = "standing"
+"""
+
+
+@pytest.mark.slow
+def test_demo_json_prints_only_the_summary_on_stdout(tmp_path: Path) -> None:
+    protocol = tmp_path / "tiny.toml"
+    protocol.write_text(DEMO_PROTOCOL)
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "drivesim.services.cli", "demo", "--json", "--out", str(out), "--protocol",
+         str(protocol), "--router", f"tcp/127.0.0.1:{free_port()}", "--rig", f"demo{free_port()}"],
+        env=child_env(), capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    summary = json.loads(done.stdout)  # nothing but the JSON: the progress went to stderr
+    assert "[demo] all services are up" in done.stderr
+    assert summary["experiment_exit_code"] == 0
+    assert summary["recordings"] and all(Path(r).is_file() for r in summary["recordings"])
+    assert Path(summary["ssq_report"]).is_file() and Path(summary["cueing_analysis"]).is_file()
+    assert summary["ssq_figures"] and all(Path(f).is_file() for f in summary["ssq_figures"])
