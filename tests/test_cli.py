@@ -77,10 +77,10 @@ BAD = [
     B("config", "show", "--config", "missing.toml", words=("missing.toml", "cannot read")),
     B("config", "show", "--config", "bad.toml", words=("bad.toml:1", "not valid TOML")),
     B("config", "show", "--config", ".", words="cannot read"),
-    B("up", "--config", "typo.toml", words=("typo.toml:4", "services.phyzics", "no service named 'phyzics'")),
-    B("run", "physics", "--config", "typo.toml", words=("typo.toml:4", "services.phyzics")),
-    B("config", "show", "--config", "typo.toml", words=("typo.toml:4", "services.phyzics")),
-    B("run", "physics", "--config", "high.toml", words=("high.toml:2", "services.physics.rate_hz", "maximum")),
+    B("up", "--config", "typo.toml", words=("typo.toml:6", "services.phyzics", "no service named 'phyzics'")),
+    B("run", "physics", "--config", "typo.toml", words=("typo.toml:6", "services.phyzics")),
+    B("config", "show", "--config", "typo.toml", words=("typo.toml:6", "services.phyzics")),
+    B("run", "physics", "--config", "high.toml", words=("high.toml:4", "services.physics.rate_hz", "maximum")),
     # --set is blamed on --set, not on the rig file
     B("run", "physics", "--set", "rate_hz=5000", words=("--set rate_hz", "maximum"), absent=("<built-in",)),
     B("run", "physics", "--set", "bogus=1", words=("--set bogus", "unknown parameter")),
@@ -123,8 +123,10 @@ BAD = [
 def files(tmp_path_factory: pytest.TempPathFactory) -> Path:
     here = tmp_path_factory.mktemp("cli")
     (here / "bad.toml").write_text("not toml [\n")
-    (here / "typo.toml").write_text('[rig]\nname = "lab"\n\n[services.phyzics]\nrate_hz = 90\n')
-    (here / "high.toml").write_text("[services.physics]\nrate_hz = 5000\n")
+    # A port of their own, so that even a broken check never starts a rig on the default port.
+    zenoh = f'[zenoh]\nrouter = "tcp/127.0.0.1:{free_port()}"\n'
+    (here / "typo.toml").write_text(f'[rig]\nname = "lab"\n{zenoh}\n[services.phyzics]\nrate_hz = 90\n')
+    (here / "high.toml").write_text(f"{zenoh}[services.physics]\nrate_hz = 5000\n")
     (here / "notmcap.mcap").write_text("hello\n")
     (here / "cut.mcap").write_bytes(RECORDING.read_bytes()[:100])  # the magic, then a record cut off
     (here / "afile").write_text("a file where a folder is expected\n")
@@ -136,7 +138,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # child is its own process with its own stdin, stdout, stderr, environment and exit code, running
 # `drivesim`'s own main(). At most four at a time.
 FORK_RUNNER = r"""
-import json, os, sys, traceback
+import json, os, signal, sys, traceback
 from drivesim.services import cli
 
 cases = json.load(sys.stdin)
@@ -155,6 +157,7 @@ for n, case in enumerate(cases):
         running[pid] = n
         continue
     code = 99
+    signal.alarm(90)  # a case that does not fail fast (a check broken) is killed, whatever it started
     try:
         os.chdir(case["cwd"])
         os.environ.update(case["env"])
