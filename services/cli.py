@@ -90,6 +90,9 @@ EXTRA_OF_PACKAGE = {
     "cryptography": "certs",
     "viser": "viewer",
     "websockets": "viewer",
+    "prompt_toolkit": "pc",
+    "foxglove": "foxglove",
+    "pylsl": "lsl",
 }
 
 # ...and for a command whose packages several extras bring, the one that brings all it needs.
