@@ -326,7 +326,7 @@ class _MotorFeedback:
         self.firmware_target: int | None = None
         self.track_since_ns: int | None = None
         self.mismatch_since_ns: int | None = None
-        self.stall_since_ns: int | None = None  # far from its target and not getting closer since
+        self.stall_since_ns: int | None = None  # last on target or closing in (None: not judged)
         self.stall_pos = 0.0
         self.outliers = 0  # consecutive read-backs rejected as implausible
         self.disabled_seen = 0  # consecutive status replies with this motor's disable bit
@@ -973,7 +973,10 @@ class PlatformCore:
             return
         error = target - reading
         if abs(error) <= cfg.motor_power_error_counts:
-            fb.stall_since_ns = None
+            # On target: the clock of "no progress" runs from here, so a cut while the cue moves
+            # is caught 150 ms after the motor last did what it was told, not 150 ms after it
+            # has fallen 12 counts behind.
+            fb.stall_since_ns, fb.stall_pos = now_ns, reading
             return
         if fb.stall_since_ns is None or (reading - fb.stall_pos) * error >= cfg.motor_power_progress_counts * abs(
             error
