@@ -81,6 +81,7 @@ class Input:
     trigger: bool = False
     values: dict[str, str] = field(default_factory=dict)
     pull: bool = False
+    maxlen: int = 10_000  # a queue's bound (the oldest go first)
 
     def __post_init__(self) -> None:
         if self.pull and self.trigger:
@@ -316,6 +317,7 @@ class ServiceShell:
                 spec.mode,
                 on_message=self._on_trigger if spec.trigger else None,
                 pull=spec.pull,
+                maxlen=spec.maxlen,
                 **spec.values,
             )
             self._has_triggers |= spec.trigger

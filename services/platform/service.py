@@ -88,6 +88,9 @@ MAX_SOURCES = 16  # cueing instances tracked at once: a flood of made-up names m
 # after a stall is caught up within four frames); a longer one would be latency, so the newest
 # goes out (counted as frames_superseded).
 MAX_BACKLOG = 4
+# Commands waiting in Zenoh's ring between two takes (≤ one slot, 5.6 ms at 90 Hz): 256 is a
+# rate of 46 000/s before the oldest are dropped, and bounds what a flood can make it hold.
+COMMAND_QUEUE = 256
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
 # What an operator reads after "arm refused: ...": the cause and what to do.
@@ -235,7 +238,12 @@ class PlatformService(Core):
 
     def inputs(self) -> dict[str, Input]:
         return {
-            "commands": Input("platform_command", mode="queue", trigger=True),
+            # Pulled, not pushed: nothing of this process runs in Zenoh's threads when a command
+            # arrives, so a flood of junk on the command keys (anyone may put on an open rig) is
+            # never decoded there, holding the interpreter lock the watchdog's loop needs. The
+            # loop takes what waits at each write slot and own tick (the write waits for its slot
+            # anyway); a command's receive time is then the take, at most one slot late.
+            "commands": Input("platform_command", mode="queue", pull=True, maxlen=COMMAND_QUEUE),
             # Only the newest frame number, for failover: read after the write (pull), so the
             # state that wakes cueing for this frame does not also wake this process.
             "vehicle": Input("vehicle_state", mode="latest", pull=True),
