@@ -82,6 +82,11 @@ OPEN_WARNING = (
 # A frame id this far ahead of what was seen is junk (a flood, a broken sender), not a frame: one
 # such message would otherwise make every later real frame look old (10 s of frames at 90 Hz).
 MAX_FRAME_JUMP = 900
+# A source silent this long whose frames then start over (lower ids, or far ahead) is a new
+# stream: physics or a telemetry source restarted, or replaced. Taken only while the seat is not
+# following (the silence has parked it), so arming follows the new stream; while following, the
+# old rule stands and such frames are dropped.
+SOURCE_RESTART_NS = 500_000_000
 MAX_SOURCES = 16  # cueing instances tracked at once: a flood of made-up names must not grow the table
 # Unwritten frames of the followed instance before the newest jumps the queue. With two write
 # slots per frame period a backlog drains by itself (one extra frame a period: a burst of four
@@ -356,6 +361,10 @@ class PlatformService(Core):
         src = self.sources[name] = _Source()
         return name, src
 
+    def _may_restart(self, src: _Source, recv_ns: int) -> bool:
+        assert self.core is not None
+        return src.frame >= 0 and recv_ns - src.recv_ns >= SOURCE_RESTART_NS and self.core.mode not in _FOLLOWING
+
     def _evict_source(self) -> bool:
         """Make room by forgetting the longest-silent instance that is neither followed nor standby."""
         keep = {self.active, self.p.standby, self._fade_from}
@@ -376,10 +385,20 @@ class PlatformService(Core):
             name, src = found
             if msg.instance != name:
                 self.counters.add("commands_instance_mismatch")  # the key names the source, not the payload
-            if msg.frame <= src.frame:
+            restarted = msg.frame <= src.frame or (src.frame >= 0 and msg.frame - src.frame > MAX_FRAME_JUMP)
+            if restarted and self._may_restart(src, item.recv_ns):
+                self.counters.add("source_restarts")
+                log.info("cueing/%s: a new stream (frame %d after %d, silent %.1f s)", name, msg.frame, src.frame,
+                         (item.recv_ns - src.recv_ns) / 1e9)  # fmt: skip
+                src.frame = -1
+                src.history.clear()
+                if name == self.active:
+                    self._last_command_frame = -1
+                    self._latest_physics_frame = msg.frame
+            elif msg.frame <= src.frame:
                 self.counters.add("commands_out_of_order")
                 continue
-            if src.frame >= 0 and msg.frame - src.frame > MAX_FRAME_JUMP:
+            elif src.frame >= 0 and msg.frame - src.frame > MAX_FRAME_JUMP:
                 self.counters.add("commands_frame_jump")
                 continue
             src.pose = Pose(msg.pose.pitch, msg.pose.roll, msg.pose.yaw)

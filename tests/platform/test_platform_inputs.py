@@ -106,6 +106,47 @@ def test_the_source_table_is_bounded(rig: Harness) -> None:
     assert rig.mode is PlatformMode.ACTIVE
 
 
+def _park_by_silence(h: Harness, seconds: float) -> None:
+    for _ in range(round(seconds * 90)):
+        h.step()
+    assert h.mode in (PlatformMode.PARKING, PlatformMode.PARKED), h.mode
+
+
+def test_a_source_that_starts_over_after_a_silence_is_followed_again_once_armed(rig: Harness) -> None:
+    # Physics (or a telemetry source) restarted under a running platform: its cueing's frame ids
+    # start again from 1. After the silence has parked the seat, that is a new stream, not junk.
+    rig.engage("study")
+    rig.run(1.0, "study")
+    assert rig.frames["study"] > 100
+    _park_by_silence(rig, 0.6)
+    rig.frames["study"] = 0
+    rig.run(0.5, "study", pitch=math.radians(2.0))
+    assert rig.svc.counters.get("source_restarts") == 1
+    assert rig.svc.sources["study"].frame == rig.frames["study"]  # taken: not dropped as old
+    assert rig.mode in (PlatformMode.PARKING, PlatformMode.PARKED)  # no motion without the operator
+    rig.engage("study")
+    rig.run(2.0, "study", pitch=math.radians(2.0))
+    assert rig.svc.core is not None
+    assert abs(rig.svc.core.limited_pose[0] - math.radians(2.0)) < 1e-3  # follows the new stream
+
+
+def test_frame_ids_that_start_over_without_a_silence_are_dropped(rig: Harness) -> None:
+    rig.engage("study")
+    rig.run(1.0, "study")
+    before = rig.frames["study"]
+    rig.frames["study"] = 0  # while ACTIVE: junk or a replay, not a new stream
+    rig.run(0.1, "study")
+    assert rig.svc.sources["study"].frame == before
+    _park_by_silence(rig, 0.6)
+    rig.frames["study"] = before
+    rig.run(0.3, "study")  # live again (parked) ...
+    rig.frames["study"] = 0
+    rig.run(0.2, "study")  # ... then old ids with no silence before them: still dropped
+    assert rig.svc.sources["study"].frame == before + 27
+    assert rig.svc.counters.get("source_restarts") == 0
+    assert rig.svc.counters.get("commands_out_of_order") >= 27
+
+
 def test_params_set_active_to_a_missing_instance_is_refused_mid_motion(rig: Harness) -> None:
     rig.engage("study")
     with pytest.raises(ControlError, match="not publishing"):
