@@ -9,12 +9,14 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from drivesim.common.bus import Bus
 from drivesim.common.config import RigConfig
@@ -83,8 +85,16 @@ class Rig:
             timeout=timeout,
         )
 
-    def client(self) -> Bus:
-        return Bus.open(self.cfg, "client")
+    def client(self, wait_s: float = 30.0) -> Bus:
+        """A client session, once the rig's router accepts it (a router the test has just
+        started may take seconds to listen on a busy machine)."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                return Bus.open(self.cfg, "client")
+            except zenoh.ZError as exc:
+                if "Unable to connect" not in str(exc) or time.monotonic() > deadline:
+                    raise
 
     def stop_all(self) -> None:
         for proc in self.procs:

@@ -79,8 +79,16 @@ def flood_run(tmp_path_factory: pytest.TempPathFactory) -> FloodRun:
 
 
 def _flood(rig: Rig, tmp_path: Path) -> FloodRun:
+    # The embedded default, but with its own pty, viewer ports and recording folder: nothing it
+    # uses is shared with another rig on this machine.
+    rig_file = tmp_path / "rig.toml"
+    link = tmp_path / "smc3"
+    rig_file.write_text(
+        f'[services.emulator]\nlink = "{link}"\n[services.platform]\nserial_port = "{link}"\n'
+        f'[services.viewer]\nport = 0\ndriver_port = 0\n[services.recorder]\noutput_dir = "{tmp_path / "runs"}"\n'
+    )
     with open(tmp_path / "up.log", "wb") as log:
-        rig.drivesim("up", stdout=log, stderr=subprocess.STDOUT)
+        rig.drivesim("up", "--config", str(rig_file), stdout=log, stderr=subprocess.STDOUT)
     with rig.client() as bus:
         assert wait_until(lambda: bool(bus.query("status", service="platform", instance="main").replies), 60)
         arm_until_active(bus, 60.0)
