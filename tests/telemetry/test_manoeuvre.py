@@ -290,23 +290,19 @@ def test_each_format_moves_the_seat_as_the_builtin_physics_does(rig: Rig, tmp_pa
             s = state.latest()
             return s is not None and s.msg.mode not in MOVING
 
-        high = -1  # the highest frame id the seat has had commands for
+        last_send = [0.0]  # when the previous source sent its last packet (monotonic s)
 
         def catch_up(run: Run) -> tuple[int, int]:
-            """(first, burst) for the run's source. The platform takes a cueing instance's commands
-            only with frame ids above the highest it has had, and a new source starts its ids
-            again (a telemetry service at 0): the seat would ignore it until its ids pass the old
-            ones. The physics publisher starts above them; a telemetry source is brought past
-            them with a burst of hold packets, one frame each."""
-            if run.name == "physics":
-                return high + 1, 0
-            assert wait_until(lambda: status_of(bus, run.name) is not None, 10.0)
-            return 0, max(0, high + 1 - int(status_of(bus, run.name).detail["frame"]))
+            """(first, burst) for the run's source. A new source starts its frame ids again (a
+            telemetry service where it left off, the physics publisher at 0): the platform takes
+            that as a new stream once the old one has been silent for half a second and the seat
+            is not following (services/platform/service.py, SOURCE_RESTART_NS)."""
+            assert wait_until(lambda: time.monotonic() - last_send[0] >= 0.6, 10.0)
+            return 0, 0
 
         def attempt(run: Run, send: Callable[[PhysicsState, int, float], None]) -> bool:
             """The run, from arming on its source to the end of braking; False if the seat did
             not follow throughout (a park or fault: on a starved machine, not this test's concern)."""
-            nonlocal high
             go, stop = threading.Event(), threading.Event()
             first, burst = catch_up(run)
             thread = threading.Thread(target=drive, args=(send, m, run, go, stop, first, burst), daemon=True)
@@ -326,11 +322,7 @@ def test_each_format_moves_the_seat_as_the_builtin_physics_does(rig: Rig, tmp_pa
             finally:
                 stop.set()
                 thread.join(5.0)
-                if run.name == "physics":
-                    high = max(high, run.last)
-                else:
-                    assert wait_until(lambda: status_of(bus, run.name) is not None, 10.0)
-                    high = max(high, int(status_of(bus, run.name).detail["frame"]) - 1)
+                last_send[0] = time.monotonic()
             if "brake" not in run.windows:
                 run.failures.append("the sender stopped early")
                 return False
