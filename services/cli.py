@@ -398,7 +398,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc), "--instance") from None
     core = build_core(core_cls, cfg, args.instance, overrides)
-    setup_logging(f"{core.service}/{core.instance}", args.log)
+    setup_logging(f"{core.service}/{core.instance}", args.log, background=True)
     role = args.mode or cfg.zenoh.mode
     # On a secured rig the session presents the service's own certificate (CN = service name).
     try:
