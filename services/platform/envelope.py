@@ -35,8 +35,9 @@ gain_i)·dt``; ``M = motor_speed·dt``, ``F`` the front travel.
    otherwise *closing in* time-optimally: the ``d2`` whose braking manoeuvre (below), relative to
    the target moving on at its own speed, comes to rest on the target (a bracket and a few
    regula-falsi steps; the bracket ends are the fastest changes that do not overshoot ``V_i``).
-   So motion within the limits is reproduced with zero lag; the output deviates only when a
-   limit binds, and approaches a step target without overshoot.
+   The output approaches a step target without overshoot and follows a moving one a braking
+   distance behind (below): never exactly on it, as that would carry it past the target if the
+   target stopped dead.
 3. **Braking law B** (``_brake``): a fixed, stateless rule mapping ``(d1, d2)`` to the next ``d2``
    with ``|Δd2| ≤ J`` and ``|d2| ≤ A``, which brings ``d1`` to zero as fast as it can and reaches
    *exact* rest (``d1 = d2 = 0``) through a terminal rule. The *braking path* of a state is the
@@ -46,6 +47,12 @@ gain_i)·dt``; ``M = motor_speed·dt``, ``F`` the front travel.
    and every frame on it is inside the axis's box bounds with ``|d1| ≤ V_i`` and ``|d2| ≤ A``
    (``_path`` simulates it and returns ``R = max|x|``, ``W = max|d1|`` and the rest point), and the
    pitch and roll paths together satisfy ``pg·R_p + rg·R_r ≤ F`` and ``pg·W_p + rg·W_r ≤ M``.
+   **The corridor:** every frame of the path must also lie in the hull of the current braking
+   path and the new target (``_blo``, ``_bhi``), so the output never goes beyond anything it was
+   asked for: a command that dips and recovers faster than the seat can follow is cut short, not
+   overshot (issue 21: the 1→2 upshift's dip 6.6 → 2.5 → 6.4°). A candidate that would follow
+   the target's motion but fails the check is replaced by the one that closes in on where the
+   target is now.
    A candidate is accepted only if it is safe; otherwise the limiter bisects the jerk between B's
    step (λ = 0) and the candidate (λ = 1) — per axis for the box/rate checks, then jointly (one λ
    for pitch and roll) for the shared front motors — and keeps the largest safe λ found.
@@ -55,7 +62,8 @@ gain_i)·dt``; ``M = motor_speed·dt``, ``F`` the front travel.
    was checked safe, or takes B's step (λ = 0). B's step needs no check: B is a fixed feedback
    law, so the braking path of the B-successor is exactly the tail of the current braking path
    (same floats), hence inside the same bounds, at rest one frame sooner, and with ``R``, ``W``
-   no larger — the stored bounds stay valid. So the invariant holds for ever, whatever the
+   no larger — the stored bounds stay valid (and it lies in the corridor, which contains the
+   current path by construction). So the invariant holds for ever, whatever the
    targets (jumps to the far edge, reversals at full speed). Every emitted frame is the first
    frame of a safe path, therefore: inside the box and, since ``|x| ≤ R``,
    ``pg·|pitch| + rg·|roll| ≤ pg·R_p + rg·R_r ≤ F`` (and ``F ≤ motor_angle_max``, rear motor via
@@ -69,7 +77,9 @@ gain_i)·dt``; ``M = motor_speed·dt``, ``F`` the front travel.
    float rounding of the differences of the emitted values (~1e-16 rad); the safety check
    compares the very floats that will be emitted.
 6. The tracking logic (step 2) affects only how well the target is followed, never safety; the
-   check is in step 4. Cost: a handful of short path simulations per axis (≈ 20 µs per frame for
+   check is in step 4. **Lag** is reported, not hidden: ``tracking_error`` (target − output now),
+   ``peak_tracking_error`` and ``frames_off`` (frames more than ``LAG_REPORT_RAD`` off), in the
+   platform's status as ``limiter_lag``. Cost: a handful of short path simulations per axis (≈ 20 µs per frame for
    three axes when tracking smooth motion, more while a limit binds; see the tests).
 
 Limits are a frozen dataclass validated at construction; config that tries to widen them beyond
@@ -97,7 +107,9 @@ from drivesim.services.platform.kinematics import (
 NS_PER_S = 1_000_000_000
 _KMAX_CAP = 400  # frames of braking the limiter simulates at most
 _BISECT = 6  # bisection steps when a limit binds (resolution 1/64 of the wanted jerk change)
-_Frame = tuple[float, float, float, tuple[float, float, float]]  # (d2, d1, x, path summary)
+_Summary = tuple[float, float, float, float, float]  # braking path: (max |x|, max |d1|, rest x, min x, max x)
+_Frame = tuple[float, float, float, _Summary]  # (d2, d1, x, path summary)
+LAG_REPORT_RAD = math.radians(0.5)  # the lag report counts frames off the target by more than this
 _SECANT = 3  # regula-falsi steps when closing in on a target
 
 
@@ -360,6 +372,8 @@ class MotionLimiter:
 
     __slots__ = (
         "_a",
+        "_bhi",
+        "_blo",
         "_d1",
         "_d2",
         "_hi",
@@ -368,6 +382,8 @@ class MotionLimiter:
         "_lo",
         "_motor_step",
         "_peak",
+        "_pmax",
+        "_pmin",
         "_reach",
         "_small",
         "_stop",
@@ -376,9 +392,13 @@ class MotionLimiter:
         "_vt",
         "_x",
         "dt",
+        "frames",
+        "frames_off",
         "geometry",
         "output",
+        "peak_tracking_error",
         "region",
+        "tracking_error",
     )
 
     def __init__(self, limits: EnvelopeLimits, geometry: Geometry, start: Pose = NEUTRAL):
@@ -402,21 +422,32 @@ class MotionLimiter:
         self._d1 = [0.0, 0.0, 0.0]
         self._d2 = [0.0, 0.0, 0.0]
         self._reach = [0.0, 0.0, 0.0]
+        self._pmin = [0.0, 0.0, 0.0]
+        self._pmax = [0.0, 0.0, 0.0]
         self._peak = [0.0, 0.0, 0.0]
         self._stop = [0.0, 0.0, 0.0]
         self._vt = [0.0, 0.0, 0.0]
+        self._blo = list(self._lo)
+        self._bhi = list(self._hi)
         self._target = NEUTRAL
         self.output = NEUTRAL
+        # The lag report: how far the output is behind its (clamped) target now, the largest such
+        # gap since the limiter was built, and how many frames were off by more than LAG_REPORT_RAD.
+        self.tracking_error = Pose(0.0, 0.0, 0.0)
+        self.peak_tracking_error = [0.0, 0.0, 0.0]
+        self.frames = 0
+        self.frames_off = 0
         self.reset(start)
 
-    @property
-    def latency_frames(self) -> float:
-        """Lag of the output behind a command whose motion is within the limits: none.
-
-        Such motion is reproduced exactly in the same frame. When a limit binds the output does
-        not lag by a fixed amount; it follows the fastest motion the limits allow instead.
-        """
-        return 0.0
+    def lag_report(self) -> dict[str, Any]:
+        """The limiter's lag for a status page: degrees, per axis (pitch, roll, yaw)."""
+        return {
+            "error_deg": [round(math.degrees(v), 3) for v in self.tracking_error],
+            "peak_error_deg": [round(math.degrees(v), 3) for v in self.peak_tracking_error],
+            "frames": self.frames,
+            "frames_off": self.frames_off,
+            "off_threshold_deg": math.degrees(LAG_REPORT_RAD),
+        }
 
     def reset(self, pose: Pose) -> None:
         """Start at rest at ``pose`` (clamped into C). Only when no motion is commanded (boot, re-arm)."""
@@ -425,17 +456,28 @@ class MotionLimiter:
         self._d1 = [0.0, 0.0, 0.0]
         self._d2 = [0.0, 0.0, 0.0]
         self._reach = [abs(v) for v in start]
+        self._pmin = list(start)
+        self._pmax = list(start)
         self._peak = [0.0, 0.0, 0.0]
         self._stop = list(start)
         self._vt = [0.0, 0.0, 0.0]
         self._target = start
         self.output = start
+        self.tracking_error = Pose(0.0, 0.0, 0.0)
 
     @property
     def rest_pose(self) -> Pose:
         """Where the output comes to rest if it brakes now (a hold here stops without overshoot)."""
         s = self._stop
         return Pose(s[0], s[1], s[2])
+
+    @property
+    def committed_range(self) -> tuple[Pose, Pose]:
+        """Per axis, the lowest and highest position on the braking path from now: the output
+        stays inside it if the target holds at :attr:`rest_pose`, and every later output stays
+        inside the hull of it and the targets given from now on (the corridor)."""
+        lo, hi = self._pmin, self._pmax
+        return Pose(lo[0], lo[1], lo[2]), Pose(hi[0], hi[1], hi[2])
 
     @property
     def stationary(self) -> bool:
@@ -480,21 +522,24 @@ class MotionLimiter:
             u = u2 + j
         return sign * u
 
-    def _path(self, axis: int, x: float, d1: float, d2: float) -> tuple[float, float, float] | None:
-        """Simulate B from (x, d1, d2) to exact rest; ``(max |x|, max |d1|, rest x)`` or None if unsafe.
+    def _path(self, axis: int, x: float, d1: float, d2: float) -> _Summary | None:
+        """Simulate B from (x, d1, d2) to exact rest; ``(max |x|, max |d1|, rest x, min x, max x)``
+        or None if unsafe.
 
-        Unsafe: any position outside the axis's bounds, any ``|d1|`` above its cap, ``|d2|``
-        above the acceleration limit, or no exact rest within ``_kmax`` frames.
+        Unsafe: any position outside this frame's corridor (``_blo``, ``_bhi``: the axis's box
+        bounds narrowed to the hull of the current braking path and the target), any ``|d1|``
+        above its cap, ``|d2|`` above the acceleration limit, or no exact rest within ``_kmax``
+        frames.
         """
-        lo, hi, vcap, a = self._lo[axis], self._hi[axis], self._vcap[axis], self._a
+        lo, hi, vcap, a = self._blo[axis], self._bhi[axis], self._vcap[axis], self._a
         if not (lo <= x <= hi and -vcap <= d1 <= vcap and -a <= d2 <= a):
             return None
         j, small, sqrt, floor = self._j, self._small, math.sqrt, math.floor
-        reach = x if x >= 0.0 else -x
+        mn = mx = x
         peak = d1 if d1 >= 0.0 else -d1
         for _ in range(self._kmax):
             if d1 == 0.0 and d2 == 0.0:
-                return reach, peak, x
+                return (mx if mx >= -mn else -mn), peak, x, mn, mx
             # d2 = self._brake(d1, d2), inlined:
             if -small <= d1 <= small and -j <= d1 + d2 <= j:
                 d2 = -d1
@@ -513,8 +558,10 @@ class MotionLimiter:
             x = x + d1
             if not (lo <= x <= hi and -vcap <= d1 <= vcap):
                 return None
-            if x > reach or -x > reach:
-                reach = x if x >= 0.0 else -x
+            if x > mx:
+                mx = x
+            elif x < mn:
+                mn = x
             if d1 > peak or -d1 > peak:
                 peak = d1 if d1 >= 0.0 else -d1
         return None
@@ -623,7 +670,7 @@ class MotionLimiter:
         nd1 = d1 + best
         return best, nd1, x + nd1
 
-    def _along(self, axis: int, nd2: float) -> tuple[float, float, float, tuple[float, float, float] | None]:
+    def _along(self, axis: int, nd2: float) -> tuple[float, float, float, _Summary | None]:
         """The new frame for second difference ``nd2`` and its braking-path summary (None: unsafe)."""
         nd1 = self._d1[axis] + nd2
         nx = self._x[axis] + nd1
@@ -639,6 +686,16 @@ class MotionLimiter:
         self._target = goal
         self._vt = vt
         x, d1 = self._x, self._d1
+        # The corridor: nothing may go beyond the hull of the current braking path (already
+        # committed) and the new target, so the output never passes anything it was asked for.
+        # The braking step's path is a tail of the current one, so it always fits.
+        blo, bhi, lo_box, hi_box = self._blo, self._bhi, self._lo, self._hi
+        for axis in range(3):
+            g = goal[axis]
+            lo = self._pmin[axis] if self._pmin[axis] < g else g
+            hi = self._pmax[axis] if self._pmax[axis] > g else g
+            blo[axis] = lo if lo > lo_box[axis] else lo_box[axis]
+            bhi[axis] = hi if hi < hi_box[axis] else hi_box[axis]
         chosen: list[_Frame] = []
         brakes: list[float] = []
         for axis in range(3):
@@ -651,6 +708,11 @@ class MotionLimiter:
                 continue
             nd2, nd1, nx = self._propose(axis, goal[axis], vt[axis], vt[axis] - vt_prev[axis])
             summary = self._path(axis, nx, nd1, nd2)
+            if summary is None and vt[axis] != 0.0:
+                # Following the target's motion would carry the output past it if it stopped
+                # now: close in on where it is instead (rests on it, inside the corridor).
+                nd2, nd1, nx = self._propose(axis, goal[axis], 0.0, 0.0)
+                summary = self._path(axis, nx, nd1, nd2)
             if summary is not None:
                 chosen.append((nd2, nd1, nx, summary))
                 continue
@@ -688,20 +750,35 @@ class MotionLimiter:
                 best_lam, best_pr = self._scale_front([0, 1], brakes, chosen, [fallbacks[0], fallbacks[1]])
             chosen[0], chosen[1] = best_pr[0], best_pr[1]
         for axis in range(3):
-            nd2, nd1, nx, (reach, peak, stop) = chosen[axis]
+            nd2, nd1, nx, (reach, peak, stop, pmin, pmax) = chosen[axis]
             self._d2[axis] = nd2
             self._d1[axis] = nd1
             self._x[axis] = nx
             self._reach[axis] = reach
             self._peak[axis] = peak
             self._stop[axis] = stop
+            self._pmin[axis] = pmin
+            self._pmax[axis] = pmax
         self.output = pose = Pose(self._x[0], self._x[1], self._x[2])
+        err = Pose(goal[0] - pose[0], goal[1] - pose[1], goal[2] - pose[2])
+        self.tracking_error = err
+        peak_err = self.peak_tracking_error
+        off = False
+        for axis in range(3):
+            e = abs(err[axis])
+            if e > peak_err[axis]:
+                peak_err[axis] = e
+            if e > LAG_REPORT_RAD:
+                off = True
+        self.frames += 1
+        if off:
+            self.frames_off += 1
         return pose
 
-    def _summary(self, axis: int) -> tuple[float, float, float]:
-        return self._reach[axis], self._peak[axis], self._stop[axis]
+    def _summary(self, axis: int) -> _Summary:
+        return self._reach[axis], self._peak[axis], self._stop[axis], self._pmin[axis], self._pmax[axis]
 
-    def _front_ok(self, pitch: tuple[float, float, float], roll: tuple[float, float, float]) -> bool:
+    def _front_ok(self, pitch: _Summary, roll: _Summary) -> bool:
         g = self.geometry
         return (
             g.pitch_gain * pitch[0] + g.roll_gain * roll[0] <= self.region.front_travel

@@ -832,6 +832,7 @@ class PlatformService(Core):
             "sources": {k: {"frame": v.frame, "alive": v.alive} for k, v in self.sources.items()},
             "frames_sent": core.frames_sent if core else 0,
             "limits": self.config.limits.fingerprint(),
+            "limiter_lag": core.limiter.lag_report() if core else {},
             **_percentiles_us("arrival_to_write", list(self._arrival_to_write_ns)),
         }
 

@@ -199,6 +199,7 @@ def test_limits_are_frozen_and_fingerprinted():
     assert limits.fingerprint() != EnvelopeLimits().fingerprint()
 
 
+@settings(deadline=None)  # a slow, shared machine must not fail it: speed is not what it checks
 @given(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(0.01, 0.2), st.floats(0.05, 0.5))
 def test_ramp_respects_rate_and_accel_and_arrives(p, r, y, rate, accel):
     ramp = Ramp(Pose(p, r, y))
@@ -217,7 +218,7 @@ def test_ramp_respects_rate_and_accel_and_arrives(p, r, y, rate, accel):
 
 
 # ---------------------------------------------------------------------------------------------
-# The limiter on its own: no lag within the limits, no overshoot, every bound on the edge cases
+# The limiter on its own: close following, no overshoot, every bound on the edge cases
 
 REGION = MotionLimiter(LIMITS, KIN.geometry).region
 EDGE_VALUES = (
@@ -268,25 +269,37 @@ def sine_targets(amp_deg=1.0, hz=0.5, seconds=6.0, smooth_start=True):
     return out
 
 
-def test_small_smooth_motion_is_reproduced_with_no_lag():
+def braking_gap(speed: float, limits: EnvelopeLimits = LIMITS) -> float:
+    """How far behind a target moving at ``speed`` (rad/s) the output may stay: its jerk-limited
+    braking distance (v·sqrt(v/jerk) for a triangular deceleration; 1.5× for the discrete
+    braking law), plus one frame of the target's motion."""
+    jerk = math.radians(limits.jerk_max_deg_s3)
+    return 1.5 * speed * math.sqrt(speed / jerk) + speed * limits.frame_period_s
+
+
+def test_small_smooth_motion_is_followed_within_its_braking_distance():
+    """Zero lag would overshoot if the target stopped dead (issue 21): the output keeps its
+    jerk-limited braking distance behind a moving target, no more."""
     targets = sine_targets()
     lim, poses, frames = run_limiter(targets)
-    assert lim.latency_frames == 0.0
-    for t, p in zip(targets, poses[1:], strict=True):
-        assert max(abs(a - b) for a, b in zip(t, p, strict=True)) < 1e-12  # same frame, no lag
+    for axis, amp in enumerate((1.0, 0.8, 0.5)):
+        v = math.radians(amp) * 2 * math.pi * 0.5  # the sine's top speed
+        gap = max(abs(t[axis] - p[axis]) for t, p in zip(targets, poses[1:], strict=True))
+        assert gap <= braking_gap(v), (axis, math.degrees(gap))
     check_float_poses(poses, LIMITS, lim.region)
     check_frames(frames, LIMITS, KIN)
 
 
-def test_smooth_motion_after_a_speed_step_is_caught_and_then_has_no_lag():
+def test_smooth_motion_after_a_speed_step_is_caught_and_then_followed_closely():
     targets = sine_targets(smooth_start=False)
     lim, poses, frames = run_limiter(targets)
     catch = 30  # 0.3 s to absorb the initial speed step (infinite acceleration)
-    for axis in range(3):
+    for axis, amp in enumerate((1.0, 1.0, 0.5)):
         ref = [t[axis] for t in targets[catch:]]
         out = [p[axis] for p in poses[1 + catch :]]
         assert lag_frames(ref, out) <= 2
-        assert max(abs(r - o) for r, o in zip(ref, out, strict=True)) < 1e-9
+        v = math.radians(amp) * 2 * math.pi * 0.5
+        assert max(abs(r - o) for r, o in zip(ref, out, strict=True)) <= braking_gap(v)
     check_float_poses(poses, LIMITS, lim.region)
     check_frames(frames, LIMITS, KIN)
 
