@@ -18,8 +18,9 @@ Model (see /work/shared/reference/vehicle.md):
   resistance and brakes act as Coulomb friction: when they can hold the car, it stays exactly at
   v = 0 (no chatter about zero, no creeping backwards from the brakes).
 * Drivetrain: engine torque curve × torque-converter multiplication × gear × final drive; shift
-  schedule in engine rpm, interpolated by throttle, with hysteresis checked at load time; a smooth
-  torque dip during each shift; constant idle creep in D and R (F_c0·(1 − v/v_c)); traction limited
+  schedule in engine rpm, interpolated by throttle, with hysteresis checked at load time; each shift
+  hands the torque over from the old ratio to the new one along a raised cosine over ``shift_time``
+  (a clutch-to-clutch shift's torque phase), so the drive force never steps; constant idle creep in D and R (F_c0·(1 − v/v_c)); traction limited
   by μ·F_z on the driven axle.
 
 Integration is semi-implicit Euler with substeps no longer than ``max_substep`` (the tyre
@@ -98,7 +99,7 @@ class VehicleParams:
     upshift_rpm_full: float = 6000.0  # ... and at full throttle (interpolated)
     downshift_rpm_light: float = 1000.0
     downshift_rpm_full: float = 3200.0
-    shift_time: float = 0.3  # s, torque dip per shift
+    shift_time: float = 0.4  # s, torque handover from the old gear's ratio to the new one
     min_time_in_gear: float = 0.6  # s, no new shift before this
     creep_force: float = 900.0  # N at standstill in D or R, no throttle
     creep_speed: float = 2.5  # m/s at which the creep force has faded to zero
@@ -298,6 +299,7 @@ class Vehicle:
         self.ay = 0.0
         self._long_accel = 0.0  # last substep's longitudinal acceleration, for load transfer
         self._shift_timer = 0.0
+        self._shift_from = 0.0  # the ratio a shift in progress started from
         self._time_in_gear = 0.0
 
     def stop(self) -> None:
@@ -366,6 +368,27 @@ class Vehicle:
         else:
             self.gear = self._gear_for_speed(self.throttle)
 
+    def _start_shift(self, gear: int) -> None:
+        self._shift_from = self._effective_ratio()
+        self.gear = gear
+        self._shift_timer = self.params.shift_time
+        self._time_in_gear = 0.0
+
+    def _effective_ratio(self) -> float:
+        """The gearbox ratio now. A shift hands the torque over from the old ratio to the new one
+        along a raised cosine over ``shift_time`` (the off-going clutch releasing while the
+        on-coming one applies): the drive force, the engine speed and the rotating mass change
+        smoothly, with zero slope at both ends, instead of stepping — a step in the drive force is a
+        step in a_x, which the study's unfiltered pitch cue would pass to the seat as a jolt."""
+        p = self.params
+        if self.gear <= 0:
+            return p.reverse_ratio
+        ratio = p.gear_ratios[self.gear - 1]
+        if self._shift_timer > 0.0 and self._shift_from > 0.0:
+            w = 0.5 * (1.0 - math.cos(math.pi * (1.0 - self._shift_timer / p.shift_time)))
+            return self._shift_from + w * (ratio - self._shift_from)
+        return ratio
+
     def _gear_for_speed(self, throttle: float) -> int:
         p = self.params
         wheel_rpm = max(self.vx, 0.0) / p.wheel_radius * RPM_PER_RAD_S
@@ -402,17 +425,10 @@ class Vehicle:
             in_gear = wheel_rpm * p.gear_ratios[self.gear - 1] * p.final_drive
             if self._shift_timer <= 0.0 and self._time_in_gear >= p.min_time_in_gear:
                 if self.gear < len(p.gear_ratios) and in_gear > p.upshift_rpm(thr):
-                    self.gear += 1
-                    self._shift_timer = p.shift_time
-                    self._time_in_gear = 0.0
+                    self._start_shift(self.gear + 1)
                 elif self.gear > 1 and in_gear < p.downshift_rpm(thr):
-                    self.gear -= 1
-                    self._shift_timer = p.shift_time
-                    self._time_in_gear = 0.0
-            gear_ratio = p.gear_ratios[self.gear - 1]
-        else:
-            gear_ratio = p.reverse_ratio
-        ratio = gear_ratio * p.final_drive
+                    self._start_shift(self.gear - 1)
+        ratio = self._effective_ratio() * p.final_drive
         turbine_rpm = abs(self.vx) / p.wheel_radius * RPM_PER_RAD_S * ratio
         free_rpm = p.idle_rpm + thr * (p.converter_stall_rpm - p.idle_rpm)
         self.engine_rpm = max(turbine_rpm, free_rpm)
@@ -422,9 +438,6 @@ class Vehicle:
             thr * self._engine_torque(self.engine_rpm) * gain * ratio * p.drivetrain_efficiency / p.wheel_radius
         )
         if self._shift_timer > 0.0:
-            # Smooth torque dip (half sine) while the clutches swap.
-            phase = 1.0 - self._shift_timer / p.shift_time
-            engine_force *= 1.0 - 0.6 * math.sin(math.pi * phase)
             self._shift_timer = max(0.0, self._shift_timer - h)
         if direction < 0:
             engine_force *= _finite_clamped(p.reverse_speed_max + self.vx, 0.0, 1.0)
@@ -452,7 +465,7 @@ class Vehicle:
         brake_force = min(self.brake * m * p.max_brake_decel, p.tyre_mu * weight_n)
         roll_force = (p.rolling_resistance + p.rolling_resistance_v2 * vx * vx) * weight_n
         aero = self._drag_k * vx * abs(vx)
-        gear_ratio = p.gear_ratios[self.gear - 1] if self.gear > 0 else p.reverse_ratio
+        gear_ratio = self._effective_ratio()
         m_eq = m * (1.0 + p.rotating_mass_factor + 0.0025 * gear_ratio * gear_ratio)
 
         # Dynamic single track, weighted in only above walking speed.
