@@ -11,11 +11,16 @@ highway values and says so:
 * grades of ±4.5 %, reached through parabolic vertical curves (the grade changes linearly with
   distance, so height and grade are continuous and the grade rate is bounded; no vertical jolt);
   an incline or decline turn holds its full grade over the whole turn; a plateau turn is flat;
-* horizontal alignment: straights, clothoid (Euler spiral) transitions and 100 m circular arcs.
-  The clothoids ramp curvature linearly, so steady driving sees lateral acceleration rise smoothly
-  instead of stepping when entering an arc (a bare straight-to-arc joint would step the lateral
-  acceleration, which the motion cueing would pass to the platform as a jolt). The stated turn
-  angle is the total heading change of clothoid + arc + clothoid; the arc itself is exactly 100 m;
+* horizontal alignment: straights, short clothoid (Euler spiral) transitions and 100 m circular
+  arcs. The clothoids ramp curvature linearly, so steady driving sees lateral acceleration rise
+  smoothly instead of stepping when entering an arc (a bare straight-to-arc joint would step the
+  lateral acceleration, which the motion cueing would pass to the platform as a jolt); they are
+  short (``transition_length``, 9 m) so that every turn is at the paper's 100 m for ≥ 80 % of its
+  heading change. The stated turn angle is the total heading change of clothoid + arc + clothoid;
+  :meth:`Track.turn_table` (``python -m drivesim.services.physics.track``) prints each turn's
+  arc at 100 m, transitions and grade;
+* the lap length: the paper gives none. The straights are sized so that the paper's mean lap time
+  (3.44 min) comes out at a highway pace of ≈ 87 km/h (≈ 5.0 km); see the data file;
 * two straights are marked ``closing``: the builder solves their lengths so the loop closes exactly
   in position; heading closes because the signed turn angles sum to 360°, elevation closes because
   each incline turn has a decline twin of the same angle and hence the same length.
@@ -92,6 +97,21 @@ class TurnSpec:
     angle_deg: float
     direction: str
     slope: str
+
+
+@dataclass(frozen=True, slots=True)
+class TurnRow:
+    """One turn as built: what the per-turn table shows (``python -m drivesim.services.physics.track``)."""
+
+    number: int  # 1.. in driving order
+    angle_deg: float  # total heading change, clothoids included
+    direction: str
+    slope: str
+    start_s: float  # where its entry transition begins, m from the line
+    arc_m: float  # length driven at exactly turn_radius
+    transition_m: float  # length of each of the two clothoids
+    share_at_radius: float  # fraction of the heading change made at turn_radius
+    grade_percent: float  # held through the whole turn (+ uphill)
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,6 +253,7 @@ class Track:
         self.length = s
         # (start s, end s, turn) per turn, in driving order; clothoids count as part of the turn.
         self.turn_intervals = [(spans[i][0], spans[i][1], turn_of_segment[i]) for i in sorted(spans)]
+        self.turn_rows = [self._turn_row(n, *iv) for n, iv in enumerate(self.turn_intervals, start=1)]
 
         # Grade knots: ramp over the vertical curve before the turn, hold through it, ramp after.
         lv = self.vertical_curve_length
@@ -259,6 +280,42 @@ class Track:
             self._grade_knot_z.append(self._grade_knot_z[-1] + ds * (knots[j][1] + knots[j - 1][1]) / 2)
 
         self._sample(sample_spacing)
+
+    def _turn_row(self, number: int, start: float, end: float, turn: TurnSpec) -> TurnRow:
+        lt = min(self.transition_length, (end - start) / 2)
+        arc = end - start - 2 * lt
+        angle = math.radians(turn.angle_deg)
+        return TurnRow(
+            number=number,
+            angle_deg=turn.angle_deg,
+            direction=turn.direction,
+            slope=turn.slope,
+            start_s=start,
+            arc_m=arc,
+            transition_m=lt,
+            share_at_radius=arc / self.turn_radius / angle,
+            grade_percent=100.0 * _SLOPES[turn.slope] * self.grade,
+        )
+
+    def turn_table(self) -> str:
+        """The per-turn table and the lap's make-up, as Markdown."""
+        r = self.turn_radius
+        lines = [
+            f"Track `{self.name}`: lap {self.length:.1f} m, {len(self.turns)} turns at R = {r:g} m, "
+            f"transitions {self.transition_length:g} m, straights "
+            + ", ".join(f"{x:.0f}" for x in self.straight_lengths)
+            + " m",
+            "",
+            f"| turn | angle | direction | slope | from s (m) | arc at {r:g} m (m) | transition (m, each end) "
+            f"| heading change at {r:g} m | grade |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for t in self.turn_rows:
+            lines.append(
+                f"| {t.number} | {t.angle_deg:g}° | {t.direction} | {t.slope} | {t.start_s:.0f} | {t.arc_m:.1f} "
+                f"| {t.transition_m:g} | {100 * t.share_at_radius:.1f} % | {t.grade_percent:+.1f} % |"
+            )
+        return "\n".join(lines)
 
     # ----- build-time evaluation (exact, used to fill the tables) -----
 
@@ -448,3 +505,21 @@ def load_track(path: str | Path) -> Track:
 def study_track() -> Track:
     """The study's highway loop (shipped data file; built once per process)."""
     return load_track(STUDY_TRACK_FILE)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m drivesim.services.physics.track [FILE.toml]``: print a track's per-turn table."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    try:
+        track = load_track(args[0]) if args else study_track()
+    except (OSError, TrackSpecError) as exc:
+        print(f"cannot load the track: {exc}", file=sys.stderr)
+        return 2
+    print(track.turn_table())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -20,8 +20,10 @@ Model (see /work/shared/reference/vehicle.md):
 * Drivetrain: engine torque curve × torque-converter multiplication × gear × final drive; shift
   schedule in engine rpm, interpolated by throttle, with hysteresis checked at load time; each shift
   hands the torque over from the old ratio to the new one along a raised cosine over ``shift_time``
-  (a clutch-to-clutch shift's torque phase), so the drive force never steps; constant idle creep in D and R (F_c0·(1 − v/v_c)); traction limited
-  by μ·F_z on the driven axle.
+  (a clutch-to-clutch shift's torque phase), so the drive force never steps; idle creep in D and R,
+  fading with speed as a torque converter's does (F_c0·(1 − v/v_c)) or, with ``creep_mode =
+  "constant"``, the paper's "constant idle acceleration" (F_c0 at any speed); traction limited by
+  μ·F_z on the driven axle.
 
 Integration is semi-implicit Euler with substeps no longer than ``max_substep`` (the tyre
 equations are stiff at low speed), so a 90 Hz frame and a 1000 Hz frame give the same dynamics.
@@ -40,6 +42,7 @@ from typing import Any
 GRAVITY = 9.81
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 SELECTORS = ("D", "N", "R")
+CREEP_MODES = ("fading", "constant")
 
 
 class VehicleConfigError(ValueError):
@@ -102,7 +105,11 @@ class VehicleParams:
     shift_time: float = 0.4  # s, torque handover from the old gear's ratio to the new one
     min_time_in_gear: float = 0.6  # s, no new shift before this
     creep_force: float = 900.0  # N at standstill in D or R, no throttle
-    creep_speed: float = 2.5  # m/s at which the creep force has faded to zero
+    creep_speed: float = 2.5  # m/s at which the creep force has faded to zero ("fading")
+    # "fading": a torque converter's creep, gone above creep_speed. "constant": the paper's Fig. 2,
+    # "a constant idle acceleration" added in Drive, at every speed (the car then rolls on to the
+    # speed where drag and rolling resistance eat creep_force: ≈ 40 m/s for the defaults).
+    creep_mode: str = "fading"
     max_brake_decel: float = 9.5  # m/s² at full pedal (capped by the tyres)
     brake_front_share: float = 0.65
     reverse_speed_max: float = 6.0  # m/s
@@ -178,6 +185,8 @@ class VehicleParams:
             raise VehicleConfigError("vehicle.brake_front_share must be in [0, 1]")
         if not -1 < self.tyre_e <= 1:
             raise VehicleConfigError("vehicle.tyre_e must be in (-1, 1]")
+        if self.creep_mode not in CREEP_MODES:
+            raise VehicleConfigError(f"vehicle.creep_mode must be one of {CREEP_MODES}, got {self.creep_mode!r}")
         if self.max_substep > 0.01:
             raise VehicleConfigError("vehicle.max_substep must be <= 0.01 s (stiff tyre dynamics)")
         if self.blend_speed_high <= self.blend_speed_low:
@@ -236,6 +245,8 @@ class VehicleParams:
                 ):
                     raise VehicleConfigError("vehicle.gear_ratios must be a list of numbers")
                 values[key] = [float(v) for v in value]
+            elif key == "creep_mode":
+                values[key] = value  # checked in __post_init__
             else:
                 if isinstance(value, bool) or not isinstance(value, int | float):
                     raise VehicleConfigError(f"vehicle.{key} must be a number, got {value!r}")
@@ -441,7 +452,10 @@ class Vehicle:
             self._shift_timer = max(0.0, self._shift_timer - h)
         if direction < 0:
             engine_force *= _finite_clamped(p.reverse_speed_max + self.vx, 0.0, 1.0)
-        creep = p.creep_force * _finite_clamped(1.0 - direction * self.vx / p.creep_speed, 0.0, 1.5)
+        if p.creep_mode == "constant":
+            creep = p.creep_force
+        else:
+            creep = p.creep_force * _finite_clamped(1.0 - direction * self.vx / p.creep_speed, 0.0, 1.5)
         return direction * (engine_force + creep)
 
     def _substep(self, h: float, grade: float) -> None:

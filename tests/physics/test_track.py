@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivesim.services.physics.track import STUDY_TRACK_FILE, Track, TrackSpecError, study_track
+from drivesim.services.physics.track import STUDY_TRACK_FILE, Track, TrackSpecError, main, study_track
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,7 @@ def test_no_vertical_or_lateral_jolts(samples: dict[str, np.ndarray], track: Tra
     dz = np.diff(z)
     assert np.max(np.abs(dz - ds * (grade[:-1] + grade[1:]) / 2)) < 5e-5
     # Curvature ramps (clothoids): no step between samples, heading continuous.
-    assert np.max(np.abs(np.diff(k))) <= 1.01 * (0.01 / 40) * ds
+    assert np.max(np.abs(np.diff(k))) <= 1.01 * (0.01 / track.transition_length) * ds
     assert np.max(np.abs(np.diff(h))) <= 1.01 * 0.01 * ds
 
 
@@ -162,3 +162,57 @@ def test_bad_specs_are_rejected_with_reasons() -> None:
     bad["geometry"]["vertical_curve_length"] = 400.0
     with pytest.raises(TrackSpecError, match="overlap"):
         Track(bad)
+
+
+def _heading_at_radius(samples: dict[str, np.ndarray], radius: float) -> list[tuple[float, float]]:
+    """Per turn (driving order): (total |heading change|, the part made at exactly ``radius``),
+    integrated from the sampled curvature."""
+    k = samples["curvature"]
+    ds = float(samples["s"][1] - samples["s"][0])
+    out = []
+    for a, b in _turn_runs(k):
+        seg = np.abs(k[a : b + 1])
+        mid = (seg[:-1] + seg[1:]) / 2 * ds  # heading change per sample interval
+        at_r = np.isclose(seg[:-1], 1 / radius, rtol=0, atol=1e-12) & np.isclose(
+            seg[1:], 1 / radius, rtol=0, atol=1e-12
+        )
+        out.append((float(mid.sum()), float(mid[at_r].sum())))
+    return out
+
+
+def test_every_turn_is_at_100_m_for_at_least_80_percent_of_its_heading_change(
+    track: Track, samples: dict[str, np.ndarray]
+) -> None:
+    """The paper: turns at 100 m radius. Measured on the built geometry, not read from the spec."""
+    turns = _heading_at_radius(samples, 100.0)
+    assert len(turns) == 9
+    for (total, at_r), row in zip(turns, track.turn_rows, strict=True):
+        assert total == pytest.approx(math.radians(row.angle_deg), abs=1e-3)
+        assert at_r / total >= 0.80, (row.angle_deg, at_r / total)
+        # The table says what the geometry is (one sample interval of slack).
+        assert row.share_at_radius == pytest.approx(at_r / total, abs=track.sample_spacing / 100.0 / total * 2)
+        assert row.arc_m == pytest.approx(at_r * 100.0, abs=2 * track.sample_spacing)
+
+
+def test_transition_length_is_a_parameter(samples: dict[str, np.ndarray]) -> None:
+    spec = tomllib.loads(STUDY_TRACK_FILE.read_text())
+    spec["geometry"]["transition_length"] = 40.0
+    long = Track(spec)
+    shares = [at_r / total for total, at_r in _heading_at_radius(long.samples(), 100.0)]
+    assert min(shares) < 0.5  # 40 m clothoids leave a 30° turn only 24 % at 100 m (main's track)
+    assert [r.transition_m for r in long.turn_rows] == [40.0] * 9
+    base = [at_r / total for total, at_r in _heading_at_radius(samples, 100.0)]
+    assert all(b > s for b, s in zip(base, shares, strict=True))
+
+
+def test_the_per_turn_table_is_printed(capsys: pytest.CaptureFixture[str], track: Track) -> None:
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    print(out)  # shown with -s: the table the docs quote
+    rows = [line for line in out.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert len(rows) == 9
+    for line, row in zip(rows, track.turn_rows, strict=True):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1] == f"{row.angle_deg:g}°" and cells[3] == row.slope
+        assert float(cells[5]) == pytest.approx(row.arc_m, abs=0.05)
+    assert f"lap {track.length:.1f} m" in out

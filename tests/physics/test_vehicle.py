@@ -104,6 +104,23 @@ def test_idle_creep_in_drive_settles_at_walking_pace() -> None:
     assert vehicle.gear == 1
 
 
+def test_the_papers_constant_idle_acceleration_acts_at_any_speed() -> None:
+    """creep_mode = "constant" (the paper's Fig. 2): the idle force does not fade with speed."""
+    accel = {}
+    for mode in ("fading", "constant"):
+        vehicle = Vehicle(VehicleParams.from_dict({"creep_mode": mode}))
+        vehicle.vx = 15.0
+        for _ in range(10):
+            vehicle.step(VehicleControls(), 0.01)
+        accel[mode] = vehicle.ax
+    assert accel["fading"] < 0.0 < accel["constant"]  # coasting vs. still pushed at 54 km/h
+    m = VehicleParams().mass
+    extra = accel["constant"] - accel["fading"]  # the whole creep force, over the equivalent mass
+    assert VehicleParams().creep_force / (1.1 * m) <= extra <= VehicleParams().creep_force / m
+    with pytest.raises(VehicleConfigError, match="creep_mode"):
+        VehicleParams.from_dict({"creep_mode": "sometimes"})
+
+
 def test_neutral_rolls_back_on_an_incline_and_stays_on_the_flat() -> None:
     vehicle = Vehicle()
     for _ in range(500):
