@@ -36,6 +36,11 @@ Array = NDArray[np.float64]
 
 AXES = ("pitch", "roll", "yaw")
 FALSE_CUE_CLASSES = ("wrong_sign", "spurious", "missing", "tilt_rate")
+# The platform's range per axis (deg, low and high side; the H3 per the paper), for the time a cue
+# spends near its limit (where the soft limit compresses it: no longer linear).
+H3_LIMITS_DEG: dict[str, tuple[float, float]] = {"pitch": (-4.4, 6.6), "roll": (-9.0, 9.0), "yaw": (-10.0, 10.0)}
+NEAR_LIMIT_SHARE = 0.05  # "near the limit": within 5 % of it
+TRACKING_TOLERANCE_DEG = 0.5  # delivered "in step" with the command
 
 
 @dataclass(frozen=True)
@@ -263,6 +268,7 @@ class AxisMetrics:
     cue_peak: float  # max |cue|
     cue_rate_peak: float  # max |d cue/dt|: tilt axes the tilt rate, deg/s; yaw the yaw acceleration, deg/s²
     false_cues: dict[str, EventCount] = field(default_factory=dict)
+    near_limit: EventCount | None = None  # cue angle within NEAR_LIMIT_SHARE of the platform's limit
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -316,6 +322,38 @@ def axis_metrics(
     )
 
 
+def near_limit_mask(angle_deg: Array, lo: float, hi: float, share: float = NEAR_LIMIT_SHARE) -> NDArray[np.bool_]:
+    """Samples of a platform angle within ``share`` of its limit on their side (lo < 0 < hi)."""
+    a = np.asarray(angle_deg, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.asarray((a >= (1.0 - share) * hi) | (a <= (1.0 - share) * lo))
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """How closely one pose follows another on an axis (e.g. the seat its command)."""
+
+    seconds: float  # compared (both finite)
+    within_fraction: float  # of that time, |follower − leader| ≤ tolerance_deg
+    off_seconds: float
+    max_gap_deg: float
+    tolerance_deg: float
+
+
+def tracking(
+    leader_deg: Array, follower_deg: Array, dt: float, tolerance_deg: float = TRACKING_TOLERANCE_DEG
+) -> Tracking:
+    """The share of time ``follower`` is within ``tolerance_deg`` of ``leader`` (same grid, deg)."""
+    a, b = np.asarray(leader_deg, dtype=float), np.asarray(follower_deg, dtype=float)
+    ok = np.isfinite(a) & np.isfinite(b)
+    n = int(np.count_nonzero(ok))
+    if n == 0:
+        return Tracking(0.0, math.nan, 0.0, math.nan, tolerance_deg)
+    gap = np.abs(a[ok] - b[ok])
+    off = int(np.count_nonzero(gap > tolerance_deg))
+    return Tracking(n * dt, 1.0 - off / n, off * dt, float(np.max(gap)), tolerance_deg)
+
+
 # ---------------------------------------------------------------- whole recordings
 
 
@@ -353,7 +391,11 @@ def cue_deg(s: Signals, source: str, rate_window_s: float = 0.2) -> dict[str, Ar
 
 
 def analyze(
-    s: Signals, thresholds: Thresholds | None = None, max_lag_s: float = 3.0, rate_window_s: float = 0.2
+    s: Signals,
+    thresholds: Thresholds | None = None,
+    max_lag_s: float = 3.0,
+    rate_window_s: float = 0.2,
+    limits_deg: Mapping[str, tuple[float, float]] = H3_LIMITS_DEG,
 ) -> dict[str, dict[str, AxisMetrics]]:
     """source → axis → metrics, for every cue source of ``s``."""
     th = thresholds or Thresholds()
@@ -378,6 +420,11 @@ def analyze(
                 min_event_s=th.min_event_s,
                 rate_window_s=rate_window_s,
             )
+            angle = np.degrees(s.cues[source][AXES.index(axis)])
+            lo, hi = limits_deg[axis]
+            per_axis[axis].near_limit = count_events(
+                near_limit_mask(angle, lo, hi), s.dt, th.min_event_s, np.isfinite(angle)
+            )
         out[source] = per_axis
     return out
 
@@ -394,12 +441,15 @@ SIDE_BY_SIDE_METRICS: tuple[tuple[str, str, int], ...] = (
     ("rmse", "RMSE", -1),
     ("naad", "NAAD", -1),
     ("cue_rate_peak", "peak cue rate (deg/s; yaw deg/s²)", -1),
+    ("near_limit.fraction", "time within 5 % of the limit (fraction)", -1),
     *((f"false_cues.{c}.events", f"false cues: {c.replace('_', ' ')} (events)", -1) for c in FALSE_CUE_CLASSES),
 )
 
 
 def metric_value(m: AxisMetrics, name: str) -> float | None:
     """A metric by dotted name (``false_cues.wrong_sign.events``); None if the axis has none."""
+    if name.startswith("near_limit."):
+        return None if m.near_limit is None else float(getattr(m.near_limit, name.split(".")[1]))
     if name.startswith("false_cues."):
         _, cls, part = name.split(".")
         ev = m.false_cues.get(cls)

@@ -39,10 +39,12 @@ from drivesim.common.topics import topic
 from drivesim.services.cueing.analysis import (
     AXES,
     FALSE_CUE_CLASSES,
+    TRACKING_TOLERANCE_DEG,
     Array,
     AxisMetrics,
     Signals,
     Thresholds,
+    Tracking,
     analyze,
     cue_deg,
     false_cue_masks,
@@ -50,6 +52,7 @@ from drivesim.services.cueing.analysis import (
     references_deg,
     runs,
     side_by_side,
+    tracking,
     xr_summary,
 )
 
@@ -336,10 +339,10 @@ def render_report(
     ]
     header = (
         "| axis | unit | r | delay (ms) | r at delay | gain | RMSE | NAAD | peak ref | peak cue | "
-        "peak cue rate (deg/s; yaw deg/s²) | wrong sign | spurious | missing | tilt rate |"
+        "peak cue rate (deg/s; yaw deg/s²) | wrong sign | spurious | missing | tilt rate | near limit (% of time) |"
     )
     for src, per_axis in results.items():
-        lines += [f"## `{src}`", "", header, "|" + "---|" * 15]
+        lines += [f"## `{src}`", "", header, "|" + "---|" * 16]
         for axis in AXES:
             m = per_axis[axis]
             lines.append(
@@ -347,8 +350,26 @@ def render_report(
                 f"{_num(m.correlation_at_delay)} | {_num(m.gain)} | {_num(m.rmse)} | {_num(m.naad)} | "
                 f"{_num(m.ref_peak)} | {_num(m.cue_peak)} | {_num(m.cue_rate_peak, 1)} | "
                 + " | ".join(_events(m, c) for c in FALSE_CUE_CLASSES)
-                + " |"
+                + f" | {_num(100 * m.near_limit.fraction if m.near_limit else math.nan, 1)} |"
             )
+        lines.append("")
+    tracks = tracking_summary(s, rec)
+    if tracks:
+        lines += [
+            "## Delivered against the command",
+            "",
+            f"Share of the time the seat's delivered angle is within {TRACKING_TOLERANCE_DEG}° of the command it "
+            "follows (both on the grid, the command at its publish time), and the largest gap.",
+            "",
+            "| command | axis | compared (s) | within (%) | off (s) | largest gap (deg) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for inst, per_axis in tracks.items():
+            for axis, tr in per_axis.items():
+                lines.append(
+                    f"| {inst} | {axis} | {_num(tr.seconds, 1)} | {_num(100 * tr.within_fraction, 1)} | "
+                    f"{_num(tr.off_seconds, 1)} | {_num(tr.max_gap_deg)} |"
+                )
         lines.append("")
     if side is not None:
         inst = side["instances"]
@@ -373,14 +394,43 @@ def render_report(
     return "\n".join(lines)
 
 
+def tracking_summary(s: Signals, rec: Recording) -> dict[str, dict[str, Tracking]]:
+    """Per followed command instance (all commands if the file does not say), per axis: how
+    closely the delivered pose follows it."""
+    if DELIVERED not in s.cues:
+        return {}
+    followed = sorted(i for i in rec.followed if COMMAND + i in s.cues) or sorted(
+        src.removeprefix(COMMAND) for src in s.cues if src.startswith(COMMAND)
+    )
+    delivered = s.cues[DELIVERED]
+    out: dict[str, dict[str, Tracking]] = {}
+    for inst in followed:
+        command = s.cues[COMMAND + inst]
+        out[inst] = {
+            axis: tracking(np.degrees(command[i]), np.degrees(delivered[i]), s.dt) for i, axis in enumerate(AXES)
+        }
+    return out
+
+
 def terminal_table(results: dict[str, dict[str, AxisMetrics]]) -> str:
-    rows = [("source", "axis", "r", "delay ms", "gain", "RMSE", "unit", "false cues")]
+    rows = [("source", "axis", "r", "delay ms", "gain", "RMSE", "unit", "false cues", "near limit %")]
     for src, per_axis in results.items():
         for axis in AXES:
             m = per_axis[axis]
             false = sum(ev.events for ev in m.false_cues.values())
+            near = _num(100 * m.near_limit.fraction, 1) if m.near_limit else "—"
             rows.append(
-                (src, axis, _num(m.correlation), _num(m.delay_ms, 0), _num(m.gain), _num(m.rmse), m.unit, str(false))
+                (
+                    src,
+                    axis,
+                    _num(m.correlation),
+                    _num(m.delay_ms, 0),
+                    _num(m.gain),
+                    _num(m.rmse),
+                    m.unit,
+                    str(false),
+                    near,
+                )
             )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows)
@@ -546,6 +596,9 @@ def run_analysis(
         "sources": {src: {axis: m.as_dict() for axis, m in per.items()} for src, per in results.items()},
         "source_descriptions": {src: describe_source(src, rec) for src in results},
         "side_by_side": side,
+        "delivered_vs_command": {
+            inst: {axis: asdict(tr) for axis, tr in per.items()} for inst, per in tracking_summary(s, rec).items()
+        },
         "figures": figures,
         "undecodable": rec.undecodable,
         "headset": headset_summary(rec),

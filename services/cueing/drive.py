@@ -76,6 +76,7 @@ class DriveRecord:
     yaw: list[float] = field(default_factory=list)
     lap_time: float | None = None  # s, when a lap was completed
     crashed: bool = False
+    states: list[VehicleState] = field(default_factory=list)  # with keep_states
 
 
 def drive(
@@ -89,6 +90,7 @@ def drive(
     style: DriverStyle | None = None,
     pedal_tau_s: float = 0.3,
     limits: PlatformLimits | None = None,
+    keep_states: bool = False,
 ) -> DriveRecord:
     """Drive from a standing start on the line until ``laps`` laps are done (or ``seconds``)."""
     track = track or study_track()
@@ -116,7 +118,10 @@ def drive(
         result = core.step(controls, dt)
         state = result.state
         frames += 1
-        pose = cue.step(vehicle_state(state), dt)
+        vs = vehicle_state(state)
+        if keep_states:
+            rec.states.append(vs)
+        pose = cue.step(vs, dt)
         rec.time.append(state.sim_time)
         rec.gear.append(state.gear)
         rec.speed.append(state.speed)

@@ -52,13 +52,13 @@ from drivesim.services.cueing.base import (
 @dataclass
 class StudyParams(AlgorithmParams):
     pitch_gain: float = param(
-        0.4, "pitch per longitudinal acceleration, as a fraction of the gravity tilt", min=0, max=2
+        0.2, "pitch per longitudinal acceleration, as a fraction of the gravity tilt", min=0, max=2
     )
     lateral_gain: float = param(
-        0.5, "roll per body-frame lateral acceleration a_y − v_x·r, as a fraction of the gravity tilt", min=0, max=2
+        0.2, "roll per body-frame lateral acceleration a_y − v_x·r, as a fraction of the gravity tilt", min=0, max=2
     )
     centrifugal_gain: float = param(
-        0.5, "roll per centrifugal acceleration v_x·r, as a fraction of the gravity tilt", min=0, max=2
+        0.2, "roll per centrifugal acceleration v_x·r, as a fraction of the gravity tilt", min=0, max=2
     )
     grade_gain: float = param(1.0, "share of the road grade passed through to pitch (0 = off)", min=0, max=1)
     yaw_gain: float = param(0.5, "yaw rate scale into the washout", min=0, max=2)

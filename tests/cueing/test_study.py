@@ -17,7 +17,7 @@ LIMITS = PlatformLimits.from_degrees()
 
 
 def test_a_step_of_longitudinal_acceleration_steps_pitch_at_once_in_proportion() -> None:
-    algo = build("study")
+    algo = build("study", pitch_gain=0.4)
     algo.prime([vehicle_state(0)], ZERO_POSE)
     assert algo.step(vehicle_state(1), DT).pitch == 0.0
     speeding_up = algo.step(vehicle_state(2, ax=1.0), DT)
@@ -30,7 +30,7 @@ def test_a_step_of_longitudinal_acceleration_steps_pitch_at_once_in_proportion()
 
 
 def test_a_left_turn_rolls_right_side_down_from_the_centrifugal_term() -> None:
-    algo = build("study", lateral_gain=0.0)  # roll from speed × yaw rate alone
+    algo = build("study", lateral_gain=0.0, centrifugal_gain=0.5)  # roll from speed × yaw rate alone
     algo.prime([vehicle_state(0)], ZERO_POSE)
     pose = algo.step(vehicle_state(1, vx=20.0, yaw_rate=0.05, ay=1.0), DT)
     assert pose.roll == pytest.approx(0.5 * 20.0 * 0.05 / GRAVITY, rel=1e-12)
@@ -88,7 +88,7 @@ def test_yaw_onset_stays_inside_the_limit_and_unwinds_without_dead_time() -> Non
 
 
 def test_priming_from_a_delivered_pose_starts_there_and_fades_to_the_cue() -> None:
-    algo = build("study")
+    algo = build("study", pitch_gain=0.4, lateral_gain=0.5, centrifugal_gain=0.5)
     cruising = {"ax": 0.8, "yaw_rate": 0.1, "vx": 20.0, "ay": 2.0}
     recent = [vehicle_state(k, **cruising) for k in range(10)]
     delivered = Pose(pitch=math.radians(-2.0), roll=math.radians(3.0), yaw=math.radians(4.0))
@@ -106,7 +106,7 @@ def test_priming_from_a_delivered_pose_starts_there_and_fades_to_the_cue() -> No
 
 
 def test_a_hard_brake_saturates_softly_at_the_nose_down_limit() -> None:
-    algo = build("study")
+    algo = build("study", pitch_gain=0.4)
     algo.prime([vehicle_state(0)], ZERO_POSE)
     decels = (1.0, 1.6, 2.0, 2.4, 30.0, 1e6)  # m/s²: linear, then into the soft band, then a crash
     pitches = [algo.step(vehicle_state(k, ax=-a), DT).pitch for k, a in enumerate(decels, 1)]
