@@ -118,7 +118,7 @@ def test_a_cueing_gain_change_shows_up_in_the_cueing_replay(recording: Recording
 
 
 def test_an_envelope_change_shows_up_in_the_platform_replay(recording: Recording) -> None:
-    narrower = {"platform/main": {"limits": {"rate_max_deg_s": 20.0}}}
+    narrower = {"platform/main": {"limits": {"rate_max_deg_s": 10.0, "jerk_max_deg_s3": 200.0}}}  # binds on its cues
     report = process_replay.replay(recording, only="platform", overrides=narrower)
     diff = next(d for d in report.diffs if d.key == stack.PLATFORM_STATE)
     assert diff.fields[0].path.startswith("limited.") and diff.messages_differing > 100
