@@ -135,11 +135,16 @@ def test_cornering_on_the_track_gives_v2_over_r_and_vertical_curves_show() -> No
     state = core.state
     worst_ratio = 0.0
     az_seen = 0.0
+    offset = state.lateral_offset
     while state.sim_time < 110.0:
         state = core.step(follow_lane(track, state, lane=1, cruise_speed=20.0), 0.01).state
         road = track.at(state.distance)
+        drift = abs(state.lateral_offset - offset) / 0.01  # m/s across the lane
+        offset = state.lateral_offset
+        # Steady: on the arc, and the car no longer drifting across its lane (the pure-pursuit
+        # transient after a short 9 m transition lasts longer than the old 15 m margin).
         steady_arc = abs(road.curvature) > 0.00999 and abs(track.at(state.distance - 15).curvature) > 0.00999
-        if steady_arc and abs(state.ay) > 1.0:
+        if steady_arc and drift < 0.05 and abs(state.ay) > 1.0:
             # Path radius of the car: the lane's offset circle.
             radius = 1 / abs(road.curvature) - math.copysign(state.lateral_offset, road.curvature)
             worst_ratio = max(worst_ratio, abs(abs(state.ay) / (state.speed**2 / radius) - 1))
