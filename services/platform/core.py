@@ -855,7 +855,7 @@ class PlatformCore:
             ref = self.ramp.step(self._park_pose, rate * deg, accel * deg, dt)
         else:  # FAULT / ESTOP: controlled stop, then quiet
             ref = self._target_hold
-        pose = self.limiter.step(ref)
+        pose = self.limiter.step(ref, contain=mode is Mode.ACTIVE)  # ramps are followed exactly
         counts = pose_to_counts(pose, self.kinematics)
         self.limited_pose = pose
         if written:

@@ -676,8 +676,12 @@ class MotionLimiter:
         nx = self._x[axis] + nd1
         return nd2, nd1, nx, self._path(axis, nx, nd1, nd2)
 
-    def step(self, target: Pose) -> Pose:
-        """Advance one frame towards ``target``; returns the limited pose to emit."""
+    def step(self, target: Pose, *, contain: bool = True) -> Pose:
+        """Advance one frame towards ``target``; returns the limited pose to emit.
+
+        ``contain``: keep the output inside the corridor (never past what was asked). False for
+        a smooth reference generated on this side (soft start, park ramps), which never overshoots
+        its own goal and is then followed exactly, at its own sub-threshold acceleration."""
         if not (math.isfinite(target[0]) and math.isfinite(target[1]) and math.isfinite(target[2])):
             target = self._target  # defensive: the gate already refuses these; hold the last one
         goal = self.region.clamp(target)
@@ -694,8 +698,8 @@ class MotionLimiter:
             g = goal[axis]
             lo = self._pmin[axis] if self._pmin[axis] < g else g
             hi = self._pmax[axis] if self._pmax[axis] > g else g
-            blo[axis] = lo if lo > lo_box[axis] else lo_box[axis]
-            bhi[axis] = hi if hi < hi_box[axis] else hi_box[axis]
+            blo[axis] = lo if contain and lo > lo_box[axis] else lo_box[axis]
+            bhi[axis] = hi if contain and hi < hi_box[axis] else hi_box[axis]
         chosen: list[_Frame] = []
         brakes: list[float] = []
         for axis in range(3):
