@@ -13,7 +13,11 @@ Rules (also in docs/experiment.md):
   the exposure limit; the SSQ that follows it is taken at once, with the car held;
 - after a crash's SSQ, ``on_crash`` decides: next lap, repeat the lap, or stop (post-exposure);
 - the exposure clock runs in steps marked exposed and stops for good at post-exposure;
-- a familiarisation or break interrupted by a restart runs again in full.
+- a familiarisation or break interrupted by a restart runs again in full;
+- the vehicle states of a lap (while released, up to the frame that ended it) are kept and its
+  driving-performance measures (measures.py) go into its ``trial_end`` record;
+- answers given by a simulation (``synthetic``) are marked so in the session, answer and ssq
+  records.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Any
 
 from drivesim.common.messages import PhysicsEvent, PhysicsEventKind, VehicleState
 from drivesim.services.experiment import ssq
+from drivesim.services.experiment.measures import LaneGeometry, LapTrace
 from drivesim.services.experiment.protocol import Protocol, Step
 
 CAR_RETRY_S = 1.0  # re-assert the car's hold/release when physics disagrees for this long
@@ -49,10 +54,24 @@ class _Trial:
 
 
 class Engine:
-    def __init__(self, protocol: Protocol, session: str, participant: str) -> None:
+    def __init__(
+        self,
+        protocol: Protocol,
+        session: str,
+        participant: str,
+        participant_info: dict[str, Any] | None = None,
+        lane: LaneGeometry | None = None,
+        steering_ratio: float = 0.0,
+        synthetic: bool = False,
+    ) -> None:
         self.protocol = protocol
         self.session = session
         self.participant = participant
+        self.participant_info = dict(participant_info or {})  # age, sex, driving experience (optional)
+        self.lane = lane  # the lane driven in; None: no driving measures
+        self.steering_ratio = steering_ratio
+        self.synthetic = synthetic  # the answers come from a simulation, not from a person
+        self.trace: LapTrace | None = None
         self.index = -1  # current step; -1 before begin
         self.status = "idle"  # idle | running | finished | aborted
         self.answers: dict[int, int] = {}  # item -> rating, for the open questionnaire
@@ -138,6 +157,8 @@ class Engine:
                 participant=self.participant,
                 protocol=self.protocol.summary(),
                 key_version=ssq.KEY_VERSION,
+                participant_info=self.participant_info,
+                synthetic=self.synthetic,
             )
             self._enter(0, now_ns)
             return
@@ -159,7 +180,10 @@ class Engine:
             kind = rec.get("type")
             self._exposure_base_s = float(rec.get("exposure_s", self._exposure_base_s))
             self._session_base_s = float(rec.get("session_s", self._session_base_s))
-            if kind == "phase":
+            if kind == "session":
+                self.synthetic = bool(rec.get("synthetic", False))
+                self.participant_info = dict(rec.get("participant_info") or {})
+            elif kind == "phase":
                 at = int(rec["step"])
                 step = self.protocol.steps[at]
                 if step.kind == "drive":
@@ -208,6 +232,7 @@ class Engine:
         if step.kind == "drive":
             self.trial = _Trial()
             self._trial_open = True
+            self.trace = LapTrace(self.lane, self.steering_ratio) if self.lane is not None else None
             start = {"distance": self.protocol.start_distance, "lane": self.protocol.start_lane}
             self._commands.append(Command("physics", "reset", start))
             self._commands.append(Command("recorder", "split"))
@@ -249,7 +274,11 @@ class Engine:
         if goto is None:  # no post-exposure phase: stopping means finishing
             goto = len(self.protocol.steps)
         self.trial = _Trial(ended_by, lap_time, goto)
-        self._record(now_ns, "trial_end", trial=step.trial, ended_by=ended_by, lap_time=lap_time, goto=goto)
+        extra: dict[str, Any] = {}
+        if self.trace is not None:
+            extra["measures"] = self.trace.measures()
+            self.trace = None
+        self._record(now_ns, "trial_end", trial=step.trial, ended_by=ended_by, lap_time=lap_time, goto=goto, **extra)
         self._enter(step.index + 1, now_ns)
 
     def _finish(self, now_ns: int, status: str, reason: str, estop: bool = False) -> None:
@@ -284,11 +313,19 @@ class Engine:
             deadlines.append(self._next_fms_ns)
         return min(deadlines) if deadlines else None
 
-    def step(self, now_ns: int, events: list[PhysicsEvent], vehicle: VehicleState | None = None) -> None:
+    def step(
+        self,
+        now_ns: int,
+        events: list[PhysicsEvent],
+        vehicle: VehicleState | None = None,
+        states: list[VehicleState] | None = None,
+    ) -> None:
+        """``states``: every vehicle state since the last step, in order (for the lap's measures)."""
         step = self.current
         if not self.running or step is None:
             return
         if step.kind == "drive" and self._trial_open:
+            self._trace(states or [], events)
             for ev in events:
                 if ev.kind is PhysicsEventKind.LAP:
                     self._record(
@@ -313,6 +350,18 @@ class Engine:
             self._enter(step.index + 1, now_ns)
             return
         self._reconcile_car(now_ns, vehicle)
+
+    def _trace(self, states: list[VehicleState], events: list[PhysicsEvent]) -> None:
+        """Keep the lap's states: released, not crashed, up to the frame of a lap or crash event."""
+        if self.trace is None:
+            return
+        ends = [ev.frame for ev in events if ev.kind in (PhysicsEventKind.LAP, PhysicsEventKind.CRASH)]
+        last_frame = min(ends) if ends else None
+        for st in states:
+            if last_frame is not None and st.frame > last_frame:
+                break
+            if not st.held and not st.crashed:
+                self.trace.add(st.sim_time, st.lateral_offset, st.speed, st.steer_angle)
 
     def _reconcile_car(self, now_ns: int, vehicle: VehicleState | None) -> None:
         """Physics may hold or release the car by itself (its input guard); say it again."""
@@ -351,7 +400,8 @@ class Engine:
         except ValueError as exc:
             raise Refused(str(exc)) from None
         self.answers[item] = rating
-        self._record(now_ns, "answer", administration=administration, item=item, value=rating)
+        marks = {"synthetic": True} if self.synthetic else {}
+        self._record(now_ns, "answer", administration=administration, item=item, value=rating, **marks)
         if len(self.answers) < ssq.N_ITEMS:
             return None
         return self._complete(now_ns, step)
@@ -382,6 +432,7 @@ class Engine:
             oculomotor=scores.oculomotor,
             disorientation=scores.disorientation,
             total=scores.total,
+            synthetic=self.synthetic,
         )
         self.completed.append(rec)
         goto = self.trial.goto if follows and self.trial.goto is not None else step.index + 1

@@ -5,7 +5,9 @@ Layout under the results folder::
     <results>/<participant>/s<N>/log.jsonl    every record as it happens, appended and fsynced
                                  session.json the session summarised from the log (atomic rewrite)
                                  ssq.csv      one row per SSQ administration, all subscales, with how
-                                              the lap it follows crashed and its FMS ratings (atomic)
+                                              the lap it follows crashed, its FMS ratings and its
+                                              driving measures (SDLP, speed, lane exceedances,
+                                              steering reversals; measures.py) (atomic)
 
 The log is the truth: the summary and the table are derived from it and rewritten whole (temp
 file, fsync, rename), so a crash leaves either the old or the new version, never half of one.
@@ -23,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from drivesim.services.experiment import ssq
+from drivesim.services.experiment.measures import MEASURE_COLUMNS
 
 LOG = "log.jsonl"
 SUMMARY = "session.json"
@@ -54,6 +57,8 @@ CSV_COLUMNS = [
     "raw_oculomotor",
     "raw_disorientation",
     *[f"item_{i:02d}" for i in range(1, ssq.N_ITEMS + 1)],
+    *MEASURE_COLUMNS,  # of the lap the SSQ follows; empty for an SSQ that follows none
+    "synthetic",  # true: the answers come from a simulation (drivesim experiment simulate), not a person
 ]
 
 
@@ -154,6 +159,8 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "session": head.get("session", ""),
         "participant": head.get("participant", ""),
+        "participant_info": head.get("participant_info", {}),
+        "synthetic": bool(head.get("synthetic", False)),
         "protocol": head.get("protocol", {}),
         "key_version": head.get("key_version", ssq.KEY_VERSION),
         "status": end["status"] if end else "running",
@@ -183,9 +190,12 @@ def ssq_with_lap_context(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     causes: dict[int, str] = {}  # trial -> cause of its last crash not yet followed by an SSQ
     fms: dict[int, list[int]] = {}  # trial -> ratings not yet followed by an SSQ
+    measures: dict[int, dict[str, Any]] = {}  # trial -> its driving measures, from its last trial_end
     for r in records:
         kind = r.get("type")
-        if kind == "crash":
+        if kind == "trial_end" and "measures" in r:
+            measures[int(r["trial"])] = r["measures"]
+        elif kind == "crash":
             causes[int(r["trial"])] = crash_cause(r)
         elif kind == "fms":
             fms.setdefault(int(r["trial"]), []).append(int(r["value"]))
@@ -193,7 +203,15 @@ def ssq_with_lap_context(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
             trial = int(r.get("trial") or 0)
             cause = causes.pop(trial, "") if trial else ""
             ratings = fms.pop(trial, []) if trial else []
-            out.append({**r, "crash_cause": cause if r.get("after_crash") else "", "fms_ratings": ratings})
+            lap_measures = measures.pop(trial, {}) if trial else {}
+            out.append(
+                {
+                    **r,
+                    "crash_cause": cause if r.get("after_crash") else "",
+                    "fms_ratings": ratings,
+                    "measures": lap_measures,
+                }
+            )
     return out
 
 
@@ -209,6 +227,9 @@ def ssq_table(ssq_records: list[dict[str, Any]]) -> str:
         row["fms_ratings"] = " ".join(str(v) for v in ratings)
         row["fms_last"] = ratings[-1] if ratings else ""
         row.update({f"item_{i:02d}": v for i, v in enumerate(r["answers"], start=1)})
+        lap_measures = r.get("measures") or {}
+        row.update({k: "" if lap_measures.get(k) is None else lap_measures[k] for k in MEASURE_COLUMNS})
+        row["synthetic"] = "true" if r.get("synthetic") else "false"
         w.writerow(row)
     return buf.getvalue()
 

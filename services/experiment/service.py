@@ -1,6 +1,7 @@
 """The experiment service: runs one participant's session of a protocol.
 
-- Reads ``physics_events`` (lap, crash; every one, in order) and ``vehicle_state`` (latest), and
+- Reads ``physics_events`` (lap, crash; every one, in order) and ``vehicle_state`` (every one,
+  taken when it steps: a lap's states give its driving measures, measures.py), and
   what the platform actually does: ``platform_events`` (transitions with reasons, every one) and
   ``platform_state`` (latest). Its ``experiment/state`` says the seat's actual mode beside the
   requested one, and raises ``platform_alert`` when the platform stopped the seat by itself while
@@ -41,9 +42,12 @@ from drivesim.common.messages import (
 from drivesim.common.runtime import Call, ControlError, Core, Inbox, Input, Output
 from drivesim.common.topics import check_name
 from drivesim.services.experiment.engine import Command, Engine, Refused
+from drivesim.services.experiment.measures import LaneGeometry
 from drivesim.services.experiment.protocol import Protocol, load_protocol
 from drivesim.services.experiment.results import SessionStore
 from drivesim.services.experiment.seat import SeatWatch
+from drivesim.services.physics.service import track_for
+from drivesim.services.physics.vehicle import VehicleParams
 
 log = logging.getLogger("drivesim.experiment")
 
@@ -72,6 +76,19 @@ class ExperimentParams(Params):
     physics: str = param("main", "physics instance to command", live=False)
     platform: str = param("main", "platform instance to command", live=False)
     recorder: str = param("main", "recorder instance to command", live=False)
+    participant_age: float = param(0.0, "participant's age, years; 0 = not given", unit="years", min=0.0, live=False)
+    participant_sex: str = param("", "participant's sex as the lab records it (e.g. female, male); '' = not given",
+                                 live=False)  # fmt: skip
+    driving_experience_years: float = param(
+        -1.0, "participant's driving experience, years licensed; -1 = not given", unit="years", min=-1.0, live=False
+    )
+    track: str = param("", "the track physics drives (its 'track' parameter), for the lane's boundaries", live=False)
+    body_width: float = param(VehicleParams().body_width, "the car's body width (physics' vehicle), for lane "
+                              "exceedances", unit="m", min=0.5, max=3.0, live=False)  # fmt: skip
+    steering_ratio: float = param(VehicleParams().steering_ratio, "physics' vehicle steering ratio (road-wheel "
+                                  "to steering-wheel angle), for steering reversals", min=1.0, max=40.0,
+                                  live=False)  # fmt: skip
+    synthetic_answers: bool = param(False, "the answers come from a simulation: every file says so", live=False)
 
     def check(self) -> None:
         if self.participant:
@@ -105,7 +122,8 @@ class ExperimentService(Core):
     def inputs(self) -> dict[str, Input]:
         return {
             "events": Input("physics_events", mode="queue", trigger=True),
-            "vehicle": Input("vehicle_state", mode="latest"),
+            # Every state, fetched when the core steps (about once a second while driving).
+            "vehicle": Input("vehicle_state", mode="queue", pull=True),
             "platform_events": Input("platform_events", mode="queue", trigger=True),
             # 90 Hz and read about once a second: fetched when the core steps, not on arrival.
             "platform": Input("platform_state", mode="latest", pull=True),
@@ -116,10 +134,45 @@ class ExperimentService(Core):
 
     # ------------------------------------------------------------ session
 
-    def open_session(self, now_ns: int, participant: str, protocol: Protocol, new: bool = False) -> dict[str, Any]:
+    def participant_info(self) -> dict[str, Any]:
+        """What the parameters say about the participant (only what was given)."""
+        info: dict[str, Any] = {}
+        if self.p.participant_age > 0:
+            info["age"] = self.p.participant_age
+        if self.p.participant_sex:
+            info["sex"] = self.p.participant_sex
+        if self.p.driving_experience_years >= 0:
+            info["driving_experience_years"] = self.p.driving_experience_years
+        return info
+
+    def lane_geometry(self, protocol: Protocol) -> LaneGeometry | None:
+        try:
+            track = track_for(self.p.track)
+            centre = track.lane_centre_offset(protocol.start_lane)
+        except (ConfigError, OSError, ValueError) as exc:
+            log.warning("no driving measures: the track does not load (%s)", exc)
+            return None
+        return LaneGeometry(centre, track.lane_width, self.p.body_width)
+
+    def open_session(
+        self,
+        now_ns: int,
+        participant: str,
+        protocol: Protocol,
+        new: bool = False,
+        info: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
         store, records = SessionStore.open(Path(self.p.results_dir), participant, new=new)
         self.store = store
-        self.engine = Engine(protocol, store.session, participant)
+        self.engine = Engine(
+            protocol,
+            store.session,
+            participant,
+            participant_info=self.participant_info() if info is None else info,
+            lane=self.lane_geometry(protocol),
+            steering_ratio=self.p.steering_ratio,
+            synthetic=self.p.synthetic_answers,
+        )
         self.engine.begin(now_ns, records)
         if records:
             log.info("resumed session %s at step %d (%s)", store.session, self.engine.index, store.folder)
@@ -142,7 +195,7 @@ class ExperimentService(Core):
             self.store.write_derived()
         for r in records:
             if r["type"] == "ssq":
-                fields = {k: v for k, v in r.items() if k not in ("type", "step", "session_s")}
+                fields = {k: v for k, v in r.items() if k not in ("type", "step", "session_s", "synthetic")}
                 self._outbox.append(("ssq", SsqRecord(**fields)))
         self._calls.extend(self._call_for(c) for c in self.engine.take_commands())
 
@@ -213,8 +266,9 @@ class ExperimentService(Core):
         self._observe_platform(inbox, now_ns)
         if self.engine is not None:
             events = [ev for item in inbox.queued("events") if (ev := self._checked(item.msg)) is not None]
+            states = [item.msg for item in inbox.queued("vehicle")]
             vehicle = inbox.latest("vehicle")
-            self.engine.step(now_ns, events, vehicle.msg if vehicle is not None else None)
+            self.engine.step(now_ns, events, vehicle.msg if vehicle is not None else None, states)
             self._flush(now_ns)
         return self._take_outbox() + self._state_output(now_ns)
 
@@ -322,7 +376,10 @@ class ExperimentService(Core):
             raise ControlError(str(exc)) from None
         if self.store is not None:
             self.store.close()
-        result = self.open_session(now_ns, participant, protocol, bool(args.get("new_session", False)))
+        info = args.get("participant_info")
+        if info is not None and not isinstance(info, dict):
+            raise ControlError("participant_info must be a table (age, sex, driving_experience_years)")
+        result = self.open_session(now_ns, participant, protocol, bool(args.get("new_session", False)), info)
         self._outbox.extend(self._state_output(now_ns, force=True))
         return result
 
