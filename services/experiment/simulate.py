@@ -45,7 +45,7 @@ from drivesim.services.experiment.protocol import Protocol, load_protocol
 from drivesim.services.experiment.service import ExperimentParams, ExperimentService
 from drivesim.services.input.service import InputParams, InputService
 from drivesim.services.physics.service import PhysicsParams, PhysicsService
-from drivesim.services.recorder.mcapfile import RecordingFile
+from drivesim.services.recorder.mcapfile import Channel, RecordingFile
 
 RIG = "simulated"
 NS_PER_S = 1_000_000_000
@@ -158,6 +158,7 @@ class Recorder:
         self.part = 0
         self.session_id = self.participant_id = ""
         self.files: list[Path] = []
+        self._channels: dict[str, Channel] = {}  # of the open file, by key
 
     def call(self, op: str, args: dict[str, Any]) -> None:
         if op == "start":
@@ -195,12 +196,15 @@ class Recorder:
         )
         f.add_metadata("drivesim.params", self.params)
         self.file = f
+        self._channels = {}
 
     def write(self, key: str, msg: Message) -> None:
         if self.file is None:
             return
-        name = topic_name(key)
-        ch = self.file.channel(key, wire_encoding(type(msg)), topic(name), RIG)
+        ch = self._channels.get(key)
+        if ch is None:
+            ch = self.file.channel(key, wire_encoding(type(msg)), topic(topic_name(key)), RIG)
+            self._channels[key] = ch
         self.file.add(ch, self.clock.wall_ns(), msg.stamp_ns, encode(msg))
 
     def stop(self, reason: str) -> None:
@@ -402,11 +406,16 @@ def _key(name: str, values: dict[str, str]) -> str:
 class CohortRun:
     sessions: list[SimulatedSession]
     wall_s: float
+    cpu_s: float  # this process's CPU time: what the run cost on a machine shared with others
     sim_s: float  # the sessions' simulated time, added up (run one after another in a lab)
 
     @property
     def speed_up(self) -> float:
         return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    @property
+    def speed_up_per_cpu(self) -> float:
+        return self.sim_s / self.cpu_s if self.cpu_s > 0 else math.inf
 
 
 def run_cohort(
@@ -422,7 +431,7 @@ def run_cohort(
     ``progress(steps_done, sim_s)`` is told after each second of simulated time."""
     results_dir, recordings_dir = out / "results", out / "recordings"
     sessions = [SimulatedSession(p, protocol, results_dir, recordings_dir, ssq_item_s, track) for p in participants]
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     for s in sessions:
         s.start()
     running = list(sessions)
@@ -436,8 +445,8 @@ def run_cohort(
         if progress is not None and frames % per_second == 0:
             done = sum((s.experiment.engine.index if s.experiment.engine else 0) for s in sessions)
             progress(done, sum(s.sim_s for s in sessions))
-    wall = time.perf_counter() - started
-    return CohortRun(sessions, wall, sum(s.sim_s for s in sessions))
+    wall, cpu = time.perf_counter() - started, time.process_time() - cpu_started
+    return CohortRun(sessions, wall, cpu, sum(s.sim_s for s in sessions))
 
 
 # ----------------------------------------------------------------------------- command
@@ -503,6 +512,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"wrote {path}")
     print(
         f"simulated {run.sim_s / 60:.1f} min of sessions ({len(people)} participants) in {run.wall_s:.1f} s: "
-        f"{run.speed_up:.0f}× faster than real time"
+        f"{run.speed_up:.0f}× faster than real time "
+        f"({run.cpu_s:.1f} s of CPU: {run.speed_up_per_cpu:.0f}× per CPU second)"
     )
     return 0
