@@ -264,9 +264,9 @@ class ExperimentService(Core):
             if not result.ok:
                 self._note_failure(result.call, result.error, result.answered)
         self._observe_platform(inbox, now_ns)
+        states = [item.msg for item in inbox.queued("vehicle")]  # taken even with no session: none pile up
         if self.engine is not None:
             events = [ev for item in inbox.queued("events") if (ev := self._checked(item.msg)) is not None]
-            states = [item.msg for item in inbox.queued("vehicle")]
             vehicle = inbox.latest("vehicle")
             self.engine.step(now_ns, events, vehicle.msg if vehicle is not None else None, states)
             self._flush(now_ns)
