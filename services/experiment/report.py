@@ -7,7 +7,7 @@ Beside the paper (Pak & Maoz, ../shared/seed): lap time mean ± SD over every la
 that ended in a crash counts with the time it was driven: from its start to the crash), total
 exposure mean ± SD over the sessions (the exposure clock at the session's end: familiarisation,
 laps and the SSQs taken seated), the SSQ trend per trial (stats.py: the mean of the
-participants' slopes with its 95 % CI), crashes per session, and the participants' age, sex and
+participants' slopes with its 95 % CI), crashes per participant (per session), and the participants' age, sex and
 driving experience when the session files give them. Sessions whose answers were simulated
 (``drivesim experiment simulate``) say so in every table.
 
@@ -210,7 +210,7 @@ def comparison(series: list[Series]) -> list[str]:
             r.exposure_min.text(),
         ),
         ("SSQ total per trial (trend)", f"+{STUDY_SLOPE:.2f}", _trend_text(r.trend)),
-        ("crashes per session (mean ± SD)", "not reported", r.crashes.text()),
+        ("crashes per participant (mean ± SD over sessions)", "not reported", r.crashes.text()),
         ("age, years (mean ± SD)", paper_age, r.age.text()),
         ("sex", _sex_text(PAPER_SEX), _sex_text(r.sex)),
         ("driving experience, years (mean ± SD)", "not reported", r.experience_years.text()),

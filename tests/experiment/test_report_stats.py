@@ -139,7 +139,7 @@ def test_the_report_puts_them_beside_the_paper(results: Path) -> None:
     m, half = sum(slopes) / 3, 4.302653 * sample_sd(slopes) / math.sqrt(3)
     assert f"+{m:.2f} (95 % CI {m - half:+.2f} to {m + half:+.2f}), n = 3" in rows["SSQ total per trial (trend)"]
     assert "+1.44" in rows["SSQ total per trial (trend)"]
-    assert "0.67 ± 0.58 (n = 3)" in rows["crashes per session (mean ± SD)"]
+    assert "0.67 ± 0.58 (n = 3)" in rows["crashes per participant (mean ± SD over sessions)"]
     assert "24.50 ± 2.14" in rows["age, years (mean ± SD)"] and "24.00 ± 2.83 (n = 2)" in rows["age, years (mean ± SD)"]
     assert "female = 5, male = 1" in rows["sex"] and "female = 1, male = 1" in rows["sex"]
     assert "simulated" not in md
