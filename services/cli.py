@@ -42,7 +42,6 @@ EXTENSIONS: list[str] = [
     "drivesim.services.input.calibrate",
     "drivesim.services.recorder.cli",
     "drivesim.services.experiment.console",
-    "drivesim.services.experiment.simulate",  # adds 'experiment simulate' to console's 'experiment'
     "drivesim.services.platform.cli",
     "drivesim.services.cueing.analyze_cli",
     "drivesim.services.demo",

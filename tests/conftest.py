@@ -20,6 +20,7 @@ import zenoh
 
 from drivesim.common.bus import Bus
 from drivesim.common.config import RigConfig
+from drivesim.common.runtime import wait_until
 from drivesim.services.launcher import wait_for_tcp
 
 REPO = Path(__file__).resolve().parent.parent
@@ -116,6 +117,12 @@ def rig() -> Iterator[Rig]:
     if not wait_for_tcp(r.router, 15.0):
         r.stop_all()
         pytest.fail("the router did not start")
+    # Listening comes a moment before the router's own liveliness token: wait for that too, so a
+    # test that lists what is live finds the router.
+    with r.client() as bus:
+        if not wait_until(lambda: ("router", "main") in bus.alive(0.5), 15.0):
+            r.stop_all()
+            pytest.fail("the router listens but is not live on its rig")
     try:
         yield r
     finally:

@@ -506,6 +506,9 @@ def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -
     rep.add_argument("dir", help="results folder (as written by 'experiment run')")
     rep.add_argument("--out", metavar="DIR", help="where to write report.md and the figure (default: DIR)")
     rep.set_defaults(func=cmd_report)
+    from drivesim.services.experiment.simulate import add_simulate
+
+    add_simulate(exp)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -452,11 +452,8 @@ def run_cohort(
 # ----------------------------------------------------------------------------- command
 
 
-def register(sub: Any, rig_options: Callable[[argparse.ArgumentParser], None]) -> None:
-    """``experiment simulate``, added to the ``experiment`` command that console.py defines."""
-    experiment = sub.choices["experiment"]
-    # argparse has no public way to reach a parser's sub-commands once made.
-    actions = next(a for a in experiment._actions if isinstance(a, argparse._SubParsersAction))
+def add_simulate(actions: Any) -> None:
+    """``experiment simulate``, added by console.py to the ``experiment`` command's actions."""
     p = actions.add_parser(
         "simulate", help="dry-run the study: N scripted drivers with synthetic SSQ answers, results and report"
     )
