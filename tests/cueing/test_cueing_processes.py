@@ -12,6 +12,7 @@ import pytest
 from drivesim.common.messages import ControlRequest, Controls, GearSelector, PlatformCommand, VehicleState
 from drivesim.common.runtime import wait_until
 from drivesim.services.cueing.base import GRAVITY, PlatformLimits
+from drivesim.services.cueing.study import StudyParams
 
 from ..conftest import Rig
 
@@ -89,15 +90,16 @@ def test_physics_and_cueing_give_one_command_per_frame_with_pitch_following_the_
     assert len(answered) >= 0.99 * len(window), f"{len(answered)} of {len(window)} frames answered"
     assert all(c.instance == "study" and c.algorithm == "study" and c.term == 0 for c in commands)
 
-    # The car sped up, and pitch followed: nose up, in proportion to a_x (grade off, gain 0.4).
+    # The car sped up, and pitch followed: nose up, in proportion to a_x (grade off, the default pitch gain).
     pitch_limit = PlatformLimits.from_degrees().pitch
+    gain = StudyParams().pitch_gain
     accelerating = [(states[c.frame], c.pose.pitch) for c in commands if states[c.frame].ax > 0.3]
     assert len(accelerating) >= 90, "the car hardly accelerated"
     assert max(s.speed for s in states.values()) > 3.0
     assert all(pitch > 0 for _s, pitch in accelerating)
     late = accelerating[len(accelerating) // 2 :]  # past any start-up blend
     for state, pitch in late:
-        assert pitch == pytest.approx(pitch_limit.soft(0.4 * state.ax / GRAVITY), abs=math.radians(0.05))
+        assert pitch == pytest.approx(pitch_limit.soft(gain * state.ax / GRAVITY), abs=math.radians(0.05))
 
     first = next(i for i, c in enumerate(switched) if c.algorithm == "classical")
     assert all(c.term == 2 for c in switched[first:]) and all(c.term == 0 for c in switched[:first])

@@ -50,7 +50,7 @@ def test_one_command_per_frame_with_that_frames_id_instance_and_term() -> None:
         (cmd,) = feed(core, vehicle_state(k, ax=1.0))
         assert isinstance(cmd, PlatformCommand)
         assert (cmd.frame, cmd.instance, cmd.algorithm, cmd.term) == (k, "study", "study", 3)
-    assert cmd.pose.pitch == pytest.approx(0.4 / GRAVITY, rel=1e-3)
+    assert cmd.pose.pitch == pytest.approx(StudyParams().pitch_gain * 1.0 / GRAVITY, rel=1e-3)  # gain · a_x / g
     assert feed(core, None, platform_state(pose=cmd.pose)) == []  # no new frame, no command
 
 
