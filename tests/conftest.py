@@ -27,6 +27,15 @@ REPO = Path(__file__).resolve().parent.parent
 SUPPORT = REPO / "tests" / "support"
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Every slow test (real processes, a browser, real-time timing) in one lane: under
+    ``--dist loadgroup`` they run one after another on one worker, never beside each other; the
+    quick tests share the other worker (two cores: two such suites at once make timing lie)."""
+    for item in items:
+        if item.get_closest_marker("slow") is not None:
+            item.add_marker(pytest.mark.xdist_group("serial"))
+
+
 @pytest.fixture(autouse=True)
 def _own_runtime_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
     """Each test's processes get a runtime folder of their own ($XDG_RUNTIME_DIR, inherited by

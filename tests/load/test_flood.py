@@ -131,9 +131,9 @@ def _gaps(run: FloodRun) -> list[float]:
 
 @pytest.mark.xfail(
     strict=False,
-    reason="issue #17, open: since the platform writes two slots per frame, the flood's loop stalls "
-    "(0.15-0.9 s on this 2-core VM) can end in a false motor_power_lost or tracking_error FAULT with the seat "
-    "held where it stands, instead of the park it should be; every service stays alive",
+    reason="issue #17, open: quiet runs park or stay ACTIVE, but on a machine shared with other real-time work "
+    "the flood can still end in a false tracking_error or motor_power_lost FAULT with the seat held where it "
+    "stands (docs/platform.md, 'A hostile flood'); every service stays alive",
 )
 def test_a_hostile_flood_kills_no_service_and_never_leaves_the_seat_latched_where_it_stands(
     flood_run: FloodRun,
@@ -160,8 +160,8 @@ def test_a_hostile_flood_kills_no_service_and_never_leaves_the_seat_latched_wher
 
 @pytest.mark.xfail(
     strict=False,
-    reason="issue #17: under the flood the platform's loop still stalls for up to ~0.2-0.5 s on this 2-core "
-    "VM (Python's GIL is shared with the Zenoh threads that decode the junk; see docs/platform.md)",
+    reason="issue #17: under the flood the emulator still sees write gaps of 0.2-0.45 s on this 2-core VM; the "
+    "platform loop's slow steps are spent blocked, not computing (docs/platform.md, 'A hostile flood')",
 )
 def test_while_active_under_the_flood_no_write_gap_exceeds_two_frames(flood_run: FloodRun) -> None:
     modes = [m for m, _ in flood_run.seen]

@@ -29,6 +29,7 @@ import itertools
 import math
 import socket
 import statistics
+import subprocess
 import threading
 import time
 import uuid
@@ -251,17 +252,29 @@ def test_each_format_moves_the_seat_as_the_builtin_physics_does(rig: Rig, tmp_pa
     rig.drivesim("run", "platform", "--set", f'serial_port="{link}"', "--set", "watchdog_ms=200", "--no-realtime")
     study = "{" + ", ".join(f"{k}={v}" for k, v in STUDY.items()) + "}"
     rig.drivesim("run", "cueing", "--instance", "study", "--set", f"study={study}", "--no-realtime")
-    ports = {}
-    for name, (_, sets) in FORMATS.items():
-        ports[name] = free_udp_port()
-        args = [*sets, f"port={ports[name]}", "poll_hz=250"]  # idle most of the test: wake less
-        rig.drivesim("run", "telemetry", "--instance", name, "--no-realtime", *[a for s in args for a in ("--set", s)])
+    ports: dict[str, int] = {}
+    sources: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start_source(name: str) -> None:
+        ports[name] = free_udp_port()  # free when asked; another process may bind it first (then: again)
+        args = [*FORMATS[name][1], f"port={ports[name]}", "poll_hz=250"]  # idle most of the test: wake less
+        sources[name] = rig.drivesim(
+            "run", "telemetry", "--instance", name, "--no-realtime", *[a for s in args for a in ("--set", s)]
+        )
+
+    for name in FORMATS:
+        start_source(name)
     with rig.client() as bus, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
         physics = bus.publisher("vehicle_state")
         samples: list[tuple[int, Pose, PlatformMode]] = []
         states = bus.subscriber("platform_state", "queue")
         for name in FORMATS:
-            assert wait_until(lambda n=name: status_of(bus, n) is not None, 30.0), f"telemetry {name} did not start"
+            for _attempt in range(3):
+                if wait_until(lambda n=name: status_of(bus, n) is not None or sources[n].poll() is not None, 30.0):
+                    if sources[name].poll() is None:
+                        break
+                    start_source(name)  # it exited (its port was taken): a new port
+            assert status_of(bus, name) is not None, f"telemetry {name} did not start"
         assert wait_until(physics.matched, 30.0), "cueing does not subscribe to the vehicle state"
 
         def publish(s: PhysicsState, k: int, t: float) -> None:
