@@ -12,54 +12,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from drivesim.common.messages import GearSelector, VehicleState
+from drivesim.common.messages import VehicleState
 from drivesim.services.cueing.base import CueingAlgorithm, PlatformLimits, load_algorithm
 from drivesim.services.input.processing import LowPass
 from drivesim.services.input.scripted import DriverStyle, ScriptedDriver
-from drivesim.services.physics.core import PhysicsCore, PhysicsState
+from drivesim.services.physics.core import PhysicsCore
+from drivesim.services.physics.service import state_message
 from drivesim.services.physics.track import Track, study_track
 from drivesim.services.physics.vehicle import VehicleControls, VehicleParams
 
 FRAME_RATE_HZ = 90.0
-_SELECTOR = {"D": GearSelector.DRIVE, "N": GearSelector.NEUTRAL, "R": GearSelector.REVERSE}
-
-
-def vehicle_state(s: PhysicsState) -> VehicleState:
-    """The cueing input for one physics state (what the physics service publishes)."""
-    return VehicleState(
-        frame=s.frame,
-        sim_time=s.sim_time,
-        x=s.x,
-        y=s.y,
-        z=s.z,
-        heading=s.heading,
-        vx=s.vx,
-        vy=s.vy,
-        ax=s.ax,
-        ay=s.ay,
-        az=s.az,
-        fx=s.fx,
-        fy=s.fy,
-        fz=s.fz,
-        yaw_rate=s.yaw_rate,
-        speed=s.speed,
-        gear=s.gear,
-        gear_selector=_SELECTOR[s.gear_selector],
-        engine_rpm=s.engine_rpm,
-        road_pitch=s.road_pitch,
-        road_roll=s.road_roll,
-        distance=s.distance,
-        lateral_offset=s.lateral_offset,
-        lane=s.lane,
-        lap=s.lap,
-        lap_time=s.lap_time,
-        on_road=s.on_road,
-        held=s.held,
-        crashed=s.crashed,
-        steer_angle=s.steer_angle,
-        throttle=s.throttle,
-        brake=s.brake,
-    )
 
 
 @dataclass
@@ -118,7 +80,7 @@ def drive(
         result = core.step(controls, dt)
         state = result.state
         frames += 1
-        vs = vehicle_state(state)
+        vs = state_message(state)  # the cueing input: what the physics service publishes
         if keep_states:
             rec.states.append(vs)
         pose = cue.step(vs, dt)
