@@ -132,7 +132,16 @@ def test_link_cut_parks_on_the_box_and_needs_rearm(multirig: MultiRig) -> None:
                 # The box's states from the outage arrive once TCP resends them (same session).
                 parked = partial(collect, states, seen, _parked, cut_at)
                 assert wait_until(parked, 10.0), f"trial {trial}: no park"
-                delays_ms.append(park_delay_ms(seen, cut_at, [e.msg for e in park_events.drain()]))
+                # The events come on their own key and publisher thread: after the link is back
+                # they may arrive after the states that show the park.
+                events: list[PlatformEvent] = []
+
+                def watchdog_seen(got: list[PlatformEvent] = events) -> bool:
+                    got.extend(e.msg for e in park_events.drain())
+                    return any(e.to_mode is PlatformMode.PARKING and e.reason == "watchdog" for e in got)
+
+                wait_until(watchdog_seen, 5.0)
+                delays_ms.append(park_delay_ms(seen, cut_at, events))
                 print(f"trial {trial}: park began {delays_ms[-1]:.1f} ms after the last command")
                 # Link back, commands flowing again: nothing moves until the operator re-arms.
                 before = target_frames(op)
