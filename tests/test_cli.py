@@ -24,6 +24,7 @@ from drivesim.common.config import load_rig
 from drivesim.services import cli
 
 from .conftest import Rig, child_env, free_port
+from .support.protocols import TINY_PROTOCOL
 
 REPO = Path(__file__).resolve().parent.parent
 RECORDING = REPO / "tests" / "data" / "process_replay.mcap"
@@ -467,28 +468,10 @@ def test_exit_codes_are_documented_in_the_readme() -> None:
         assert f"| {code} |" in section
 
 
-DEMO_PROTOCOL = """\
-name = "tiny"
-description = "3 s familiarisation and a final SSQ"
-
-[[phase]]
-name = "familiarise"
-kind = "familiarise"
-duration_s = 3.0
-car = "hold"
-platform = "hold"
-
-[[phase]]
-name = "post"
-kind = "post_exposure"
-location = "standing"
-"""
-
-
 @pytest.mark.slow
 def test_demo_json_prints_only_the_summary_on_stdout(tmp_path: Path) -> None:
     protocol = tmp_path / "tiny.toml"
-    protocol.write_text(DEMO_PROTOCOL)
+    protocol.write_text(TINY_PROTOCOL)
     out = tmp_path / "run"
     done = subprocess.run(
         [sys.executable, "-m", "drivesim.services.cli", "demo", "--json", "--out", str(out), "--protocol",

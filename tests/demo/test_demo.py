@@ -14,30 +14,14 @@ import pytest
 from mcap.reader import make_reader
 
 from tests.conftest import child_env, free_port
+from tests.support.protocols import TINY_PROTOCOL
 
 pytestmark = pytest.mark.slow
-
-PROTOCOL = """\
-name = "tiny"
-description = "3 s familiarisation and a final SSQ: the demo's plumbing in seconds"
-
-[[phase]]
-name = "familiarise"
-kind = "familiarise"
-duration_s = 3.0
-car = "hold"
-platform = "hold"
-
-[[phase]]
-name = "post"
-kind = "post_exposure"
-location = "standing"
-"""
 
 
 def test_demo_runs_every_service_and_says_where_everything_is(tmp_path: Path) -> None:
     protocol = tmp_path / "tiny.toml"
-    protocol.write_text(PROTOCOL)
+    protocol.write_text(TINY_PROTOCOL)
     out = tmp_path / "run"
     router = f"tcp/127.0.0.1:{free_port()}"
     done = subprocess.run(
