@@ -7,9 +7,15 @@ controller at this write slot, and with events (a switch, a lost instance) to pu
 
 What it decides:
 
-* **Use** (``use``): a switch crossfades over ``crossfade_s`` from the outgoing instance's
-  command for the same frame to the incoming one's (both live), or from the pose last followed
-  (frozen) when the outgoing one is dead or a crossfade is still running, so no switch steps.
+* **Use** (``use``): a switch crossfades over ``crossfade_s`` worth of frames from the outgoing
+  instance's command for the same frame to the incoming one's (both live), or from the pose last
+  followed (frozen) when the outgoing one is dead or a crossfade is still running, so no switch
+  steps. The weight goes by frames, not by the wall clock, so a command that waits for its slot
+  or comes late does not advance the fade (and replay blends exactly as the run did); it follows
+  a smoothstep, so the fade adds no rate at its ends: the first frames after a switch move as
+  the outgoing stream moves, however far apart the two streams sit. An outgoing stream that has
+  not yet sent the frame is carried on from its last two frames (a stream one frame late would
+  otherwise be held, then catch up by two frames in one).
   Every switch raises the control term (fencing: the term is in every platform state).
 * **Failover**: if the followed instance's liveliness vanishes, or it misses
   ``failover_missed_frames`` physics frames that the standby has answered (late delivery of both
@@ -34,6 +40,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from drivesim.common.bus import Counters
+from drivesim.common.topics import FRAME_RATE_HZ
 from drivesim.services.platform.envelope import PoseCommand
 from drivesim.services.platform.kinematics import SeatPose
 
@@ -54,6 +61,9 @@ MAX_SOURCES = 16  # cueing instances tracked at once: a flood of made-up names m
 # goes out (counted as frames_superseded).
 MAX_BACKLOG = 4
 HISTORY_FRAMES = 8  # commands kept per cueing instance (for catching up and frame-paired blends)
+# An outgoing stream behind the frame being blended is carried on at its last rate for at most
+# this many frames, then held: a stream that late has stalled, and guessing further is guessing.
+MAX_CARRY_FRAMES = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,11 +96,17 @@ class Source:
     history: deque[_Kept] = field(default_factory=lambda: deque(maxlen=HISTORY_FRAMES))
 
     def pose_at(self, frame: int) -> SeatPose | None:
-        """Its command for ``frame`` if still kept, else its newest one."""
+        """Its command for ``frame`` if still kept; for a frame it has not sent yet, its newest
+        carried on at the rate of its last two frames (for at most ``MAX_CARRY_FRAMES``); else
+        its newest."""
         for kept in reversed(self.history):
             if kept.frame == frame:
                 return kept.pose
-        return self.pose
+        if self.pose is None or frame < self.frame or len(self.history) < 2:
+            return self.pose
+        last, before = self.history[-1], self.history[-2]
+        ahead = min(frame - last.frame, MAX_CARRY_FRAMES) / (last.frame - before.frame)
+        return SeatPose(*(b + ahead * (b - a) for a, b in zip(before.pose, last.pose, strict=True)))
 
 
 class SourceSelector:
@@ -102,6 +118,7 @@ class SourceSelector:
         *,
         standby: str = "",
         crossfade_s: float = 1.0,
+        frame_rate_hz: float = FRAME_RATE_HZ,
         failover_missed_frames: int = 5,
         command_max_age_s: float = 0.05,
         counters: Counters | None = None,
@@ -109,6 +126,7 @@ class SourceSelector:
         self.active = active
         self.standby = standby
         self.crossfade_s = crossfade_s
+        self.frame_rate_hz = frame_rate_hz
         self.failover_missed_frames = failover_missed_frames
         self.max_age_ns = round(command_max_age_s * 1e9)
         self.counters = counters if counters is not None else Counters()
@@ -116,7 +134,8 @@ class SourceSelector:
         self.term = 0
         self.fade_from: str | None = None  # live crossfade from this instance's commands
         self._fade_pose: SeatPose | None = None  # or from this frozen pose (dead outgoing, re-switch)
-        self._fade_start_ns = 0
+        self._fade_start_frame: int | None = None  # the last frame before the fade (None: not yet known)
+        self._weight = 1.0  # the incoming instance's weight in the pose last handed out
         self.last_followed_frame = -1  # the newest frame of the followed instance handed out
         self.latest_physics_frame = -1
         self._stale_counted = -1
@@ -195,7 +214,7 @@ class SourceSelector:
 
     def use(self, instance: str, now_ns: int, reason: str, *, failover: bool = False) -> None:
         """Follow ``instance`` from now (the caller checked :meth:`refusal` where it matters)."""
-        fading = self.crossfade(now_ns) < 1.0
+        fading = self.crossfade() < 1.0
         if instance == self.active and not fading:
             return
         outgoing = self.sources.get(self.active)
@@ -203,7 +222,9 @@ class SourceSelector:
             self.fade_from, self._fade_pose = self.active, None  # blend the two live streams
         else:
             self.fade_from, self._fade_pose = None, self._last_pose  # from where the seat is heading
-        self._fade_start_ns = now_ns
+        # The fade counts from the last frame handed out (if none yet, from the first to come).
+        self._fade_start_frame = self.last_followed_frame if self.last_followed_frame >= 0 else None
+        self._weight = 0.0 if self.fade_frames() > 0 else 1.0
         self.active = instance
         self.term += 1
         self.counters.add("switches")
@@ -261,14 +282,16 @@ class SourceSelector:
         if len(waiting) > MAX_BACKLOG:
             self.counters.add("frames_superseded", len(waiting) - 1)
         self.last_followed_frame = kept.frame
-        pose = self._blend(kept.frame, kept.pose, now_ns)
+        pose = self._blend(kept.frame, kept.pose)
         return PoseCommand(kept.frame, kept.source_stamp_ns, kept.received_ns, pose[0], pose[1], pose[2])
 
-    def crossfade(self, now_ns: int) -> float:
-        """The incoming instance's weight in the followed pose, 0..1 (1: no crossfade running)."""
-        if (self.fade_from is None and self._fade_pose is None) or self.crossfade_s <= 0.0:
-            return 1.0
-        return min(1.0, (now_ns - self._fade_start_ns) / (self.crossfade_s * 1e9))
+    def crossfade(self) -> float:
+        """The incoming instance's weight in the pose last handed out, 0..1 (1: no crossfade running)."""
+        return self._weight
+
+    def fade_frames(self) -> int:
+        """Frames a crossfade lasts (0: switches do not fade)."""
+        return max(0, round(self.crossfade_s * self.frame_rate_hz))
 
     def take_events(self) -> list[SelectorEvent]:
         events, self._events = self._events, []
@@ -296,8 +319,16 @@ class SourceSelector:
         del self.sources[min(candidates)[1]]
         return True
 
-    def _blend(self, frame: int, pose: SeatPose, now_ns: int) -> SeatPose:
-        w = self.crossfade(now_ns)
+    def _blend(self, frame: int, pose: SeatPose) -> SeatPose:
+        if self.fade_from is not None or self._fade_pose is not None:
+            if self._fade_start_frame is None:
+                self._fade_start_frame = frame - 1
+            n = self.fade_frames()
+            progress = 1.0 if n <= 0 else min(1.0, (frame - self._fade_start_frame) / n)
+            self._weight = progress * progress * (3.0 - 2.0 * progress)  # smoothstep: no rate at either end
+        else:
+            self._weight = 1.0
+        w = self._weight
         start = self._fade_pose
         if self.fade_from is not None:
             old = self.sources.get(self.fade_from)

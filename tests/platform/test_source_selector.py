@@ -11,7 +11,7 @@ from __future__ import annotations
 import itertools
 import math
 
-from hypothesis import settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
@@ -63,7 +63,7 @@ class Rig:
                 self.sel.check_failover(self.now + slot, following=True)
                 cmd = self.sel.next_command(self.now + slot, following=True, slot_due=True)
                 if cmd is not None:
-                    blended = self.sel.crossfade(self.now + slot) < 1.0
+                    blended = self.sel.crossfade() < 1.0
                     self.out.append((cmd.frame, cmd.pose, self.sel.active, blended))
             self.events += [f"{e.reason}: {e.detail}" for e in self.sel.take_events()]
 
@@ -157,12 +157,83 @@ def test_a_switch_during_a_crossfade_fades_on_from_where_the_seat_is_heading() -
     rig.run(90)
     rig.use("classical")
     rig.run(40)  # under half way
-    assert 0.0 < rig.sel.crossfade(rig.now) < 1.0
+    assert 0.0 < rig.sel.crossfade() < 1.0
     rig.use("study")  # back, mid-fade
     rig.run(180)
     assert rig.sel.active == "study" and rig.sel.term == 2
     assert rig.largest_step() <= MAX_STEP, math.degrees(rig.largest_step())
     assert rig.following("study", 45)
+
+
+# -- a switch between streams far apart, with arrival jitter ------------------------------------
+
+
+@settings(max_examples=120, deadline=None)
+@given(
+    apart_deg=st.floats(1.0, 8.0),
+    crossfade_s=st.sampled_from([0.1, 0.25, 1.0]),
+    switch_slot=st.integers(0, 1),
+    delays=st.lists(st.tuples(st.integers(0, 3), st.integers(0, 3)), min_size=60, max_size=60),
+)
+def test_a_switch_starts_at_the_outgoing_streams_rate_whatever_the_arrival_order(
+    apart_deg: float, crossfade_s: float, switch_slot: int, delays: list[tuple[int, int]]
+) -> None:
+    """Two streams ``apart_deg`` apart whose frames each come 0 to 3 half-periods late (in order
+    per stream), the switch at either slot of a frame: the first command after the switch moves
+    no more than the streams themselves do plus the smoothstep's first frame of the gap, and no
+    command during the fade more than that plus the fade's steepest frame (1.5 x gap / frames).
+    A linear fade on the wall clock stepped by the time the first frame waited (x the gap), and
+    an outgoing stream one frame late was held, then caught up two frames in one."""
+
+    def stream(name: str, frame: int) -> SeatPose:
+        offset = apart_deg / 2 if name == "study" else -apart_deg / 2
+        t = frame / 90
+        sway = 3.0 * math.sin(2 * math.pi * 0.5 * t)  # up to 9.4 °/s, as a cue moves in a turn
+        return SeatPose(math.radians(offset + sway), math.radians(offset / 3), 0.0)
+
+    sel = SourceSelector("study", standby="classical", crossfade_s=crossfade_s, command_max_age_s=0.05)
+    avail: dict[str, list[int]] = {"study": [], "classical": []}  # slot index at which frame k arrives
+    delays = delays + [(0, 0)] * (round(crossfade_s * 90) + 10)  # then on time, past the fade's end
+    for k, (d_study, d_classical) in enumerate(delays):
+        for name, d in (("study", d_study), ("classical", d_classical)):
+            avail[name].append(max(avail[name][-1] if avail[name] else 0, 2 * k + d))
+    out: list[tuple[int, SeatPose]] = []
+    switched_after = -1  # commands handed out before the switch
+    switch_at = 2 * 40 + switch_slot
+    for slot in range(2 * len(delays)):
+        now = slot * SLOT_NS
+        for name in ("study", "classical"):
+            for k, at in enumerate(avail[name]):
+                if at == slot:
+                    sel.receive(name, k, stream(name, k), source_stamp_ns=now, received_ns=now, following=True)
+        if slot == switch_at:
+            assert sel.refusal("classical", now) is None
+            sel.use("classical", now, "operator request")
+            switched_after = len(out)
+        cmd = sel.next_command(now, following=True, slot_due=True)
+        if cmd is not None:
+            out.append((cmd.frame, cmd.pose))
+    own = max(
+        step_size(stream(name, k), stream(name, k + 1)) for name in ("study", "classical") for k in range(len(delays))
+    )
+    gap = math.radians(apart_deg) * 1.05  # the streams' distance (the roll offset is smaller)
+    frames = sel.fade_frames()
+    first = 1 / frames
+    slack = math.radians(0.03)  # a carried-on frame's error: the sway's curvature over two frames
+    steps = [(b[0] - a[0], step_size(a[1], b[1])) for a, b in itertools.pairwise(out)]
+    n, first_step = steps[switched_after - 1]
+    assert first_step / n <= own + gap * first * first * (3 - 2 * first) + slack, math.degrees(first_step / n)
+    for n, step in steps:
+        assert step / n <= own + gap * 1.5 / frames + slack, math.degrees(step / n)
+    # Each blend is of the two streams' cues for the same frame (within a carried-on frame's error).
+    f0 = out[switched_after - 1][0]
+    for f, pose in out[switched_after:]:
+        p = min(1.0, (f - f0) / frames)
+        w = p * p * (3 - 2 * p)
+        a, b = stream("study", f), stream("classical", f)
+        assert step_size(pose, SeatPose(*(x + w * (y - x) for x, y in zip(a, b, strict=True)))) <= slack, (f, w)
+    assert [f for f, _ in out] == sorted({f for f, _ in out})  # each frame once, in order
+    assert sel.crossfade() == 1.0 and out[-1][1] == stream("classical", out[-1][0])
 
 
 # -- random sequences of the same events -------------------------------------------------------
