@@ -14,13 +14,17 @@ definitions is SAE J2944, 2015; the choices made here are stated with each):
   wholly inside it again; one in progress when the lap starts counts once. With the time spent
   out of the lane.
 - **Steering reversal rate** (Markkula & Engström 2006, "A steering wheel reversal rate metric
-  for assessing effects of visual and cognitive secondary task load", ITS World Congress; the 2°
-  gap as in Östlund et al. 2005, HASTE deliverable 2): the steering-wheel angle is low-pass
-  filtered (second-order Butterworth, 0.6 Hz, run forwards and backwards so extremes are not
-  delayed), its stationary points (local extrema; the ends of the lap are not) are found, and a
-  reversal is counted each time the angle has moved by at least the gap from the last extreme
-  the other way: upward and downward reversals are counted separately and added. The rate is
-  per minute of the lap's samples (their number × the sample interval).
+  for assessing effects of visual and cognitive secondary task load", 13th ITS World Congress;
+  the method SAE J2944 standardises; checked against the authors' published MATLAB
+  implementation): the steering-wheel angle is low-pass filtered (second-order Butterworth,
+  0.6 Hz, run forwards and backwards so extremes are not delayed), its stationary points are
+  found (the local extrema, and the first sample, as the reference implementation takes it: its
+  derivative starts at zero; the last sample is not), and a reversal is counted each time the
+  angle has moved by more than the gap from the last extreme the other way: upward and downward
+  reversals are counted separately and added. The gap is 3°, the paper's recommendation with the
+  0.6 Hz filter ("large" reversals, sensitive to visual load; it recommends 0.1° with a 2 Hz
+  filter for cognitive load). The rate is per minute of the lap's samples (their number × the
+  sample interval).
 
 Samples: the states of a lap from its release to the frame that ended it, while the car is
 neither held nor crashed. The steering-wheel angle is the road-wheel angle × the steering ratio
@@ -35,7 +39,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-REVERSAL_GAP_DEG = 2.0
+REVERSAL_GAP_DEG = 3.0
 REVERSAL_CUTOFF_HZ = 0.6
 MEASURE_COLUMNS = (
     "sdlp_m",
@@ -91,9 +95,10 @@ def butterworth_lowpass(values: Sequence[float], sample_s: float, cutoff_hz: flo
 
 
 def stationary_points(values: Sequence[float]) -> list[int]:
-    """Indices of the local extrema: where the direction of change flips (a flat run counts once,
-    at its first sample). The first and last samples are not stationary points."""
-    points: list[int] = []
+    """Indices of the stationary points: the first sample (the reference implementation's
+    derivative starts at zero), then the local extrema, where the direction of change flips (a
+    flat run counts once, at its first sample). The last sample is not one."""
+    points: list[int] = [0] if len(values) > 1 else []
     direction = 0
     turn_at = 0  # where the current run of one direction (or a flat stretch after it) began
     for i in range(1, len(values)):
@@ -116,7 +121,7 @@ def count_reversals(angles_deg: Sequence[float], gap_deg: float = REVERSAL_GAP_D
     for sign in (1.0, -1.0):  # upward reversals, then downward ones
         k = 0
         for j in range(1, len(theta)):
-            if sign * (theta[j] - theta[k]) >= gap_deg:
+            if sign * (theta[j] - theta[k]) > gap_deg:
                 total += 1
                 k = j
             elif sign * (theta[j] - theta[k]) < 0:

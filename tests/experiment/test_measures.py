@@ -51,41 +51,49 @@ def test_lane_exceedances_count_episodes_of_the_body_outside_the_lane() -> None:
     assert lane_exceedances([3.0, 3.0, 5.4], LANE) == (1, 2)
 
 
-def test_stationary_points_are_the_interior_extrema() -> None:
-    assert stationary_points([0, 1, 2, 1, 0]) == [2]
-    assert stationary_points([0, 1, 1, 0, 0, 1]) == [1, 3]  # a flat top counts at its start
-    assert stationary_points([0, 1, 2, 3]) == []
+def test_stationary_points_are_the_first_sample_and_the_interior_extrema() -> None:
+    # As Markkula & Engström's implementation takes them: its derivative starts at zero, so the
+    # first sample is one; the last is not.
+    assert stationary_points([0, 1, 2, 1, 0]) == [0, 2]
+    assert stationary_points([0, 1, 1, 0, 0, 1]) == [0, 1, 3]  # a flat top counts at its start
+    assert stationary_points([0, 1, 2, 3]) == [0]
+    assert stationary_points([5]) == []
 
 
 def test_reversals_need_the_gap_and_count_each_direction() -> None:
-    # Extrema 3, 2, 2.5, -1, 0, -0.5 (the last sample, 4, is an end): only 3 → -1 moves by >= 2°.
-    assert count_reversals([0, 3, 2, 2.5, -1, 0, -0.5, 4], gap_deg=2.0) == 1
-    # Extrema 3, -1, 3, -1: down, up, down.
-    assert count_reversals([0, 3, -1, 3, -1, 0], gap_deg=2.0) == 3
+    # Stationary points 0 (the start), 3, 2, 2.5, -1, 0, -0.5 (the last sample, 4, is an end):
+    # 0 → 3 up by 3°, 3 → -1 down by 4°; nothing else moves by more than 2° from its extreme.
+    assert count_reversals([0, 3, 2, 2.5, -1, 0, -0.5, 4], gap_deg=2.0) == 2
+    # Stationary points 0, 3, -1, 3, -1: up, down, up, down.
+    assert count_reversals([0, 3, -1, 3, -1, 0], gap_deg=2.0) == 4
     # The same with a gap of 5°: none.
     assert count_reversals([0, 3, -1, 3, -1, 0], gap_deg=5.0) == 0
+    # Moving by exactly the gap is not a reversal: by more than it is.
+    assert count_reversals([0, 2, 0, 2], gap_deg=2.0) == 0
+    assert count_reversals([0, 2.01, 0, 2], gap_deg=2.0) == 2
 
 
-def test_a_slow_sine_reverses_at_every_extreme_after_the_first() -> None:
+def test_a_slow_sine_reverses_at_every_extreme() -> None:
     rate = 90.0
     n = int(60 * rate)
     big = [10.0 * math.sin(2 * math.pi * 0.1 * i / rate) for i in range(n)]
-    # 0.1 Hz over 60 s: 12 extrema (6 peaks, 6 troughs); every one after the first is a reversal.
-    assert steering_reversals(big, 1 / rate) == 11
+    # 0.1 Hz over 60 s: 12 extrema (6 peaks, 6 troughs) after the start at 0; each is 10° or 20°
+    # from the one before, past the 3° gap: 12 reversals.
+    assert steering_reversals(big, 1 / rate) == 12
     small = [0.8 * math.sin(2 * math.pi * 0.1 * i / rate) for i in range(n)]
-    assert steering_reversals(small, 1 / rate) == 0  # 1.6° peak to peak is below the 2° gap
+    assert steering_reversals(small, 1 / rate) == 0  # 1.6° peak to peak is below the 3° gap
 
 
 def test_reversal_rate_is_per_minute_of_samples_and_uses_the_wheel_angle() -> None:
     rate = 50.0
     ratio = 16.0
     trace = LapTrace(LANE, steering_ratio=ratio)
-    for i in range(int(30 * rate)):  # 30 s at 0.2 Hz: 12 extrema, 11 reversals
+    for i in range(int(30 * rate)):  # 30 s at 0.2 Hz: the start and 12 extrema, 12 reversals
         wheel_deg = 6.0 * math.sin(2 * math.pi * 0.2 * i / rate)
         trace.add(i / rate, 5.4, 25.0, math.radians(wheel_deg) / ratio)
     m = trace.measures()
-    assert m["steering_reversals"] == 11
-    assert m["steering_reversal_rate_per_min"] == pytest.approx(11 / 0.5, abs=1e-3)
+    assert m["steering_reversals"] == 12
+    assert m["steering_reversal_rate_per_min"] == pytest.approx(12 / 0.5, abs=1e-3)
 
 
 def test_the_filter_keeps_a_constant_and_halves_the_cutoff_frequency() -> None:
