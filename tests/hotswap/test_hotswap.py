@@ -23,6 +23,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import time
 import uuid
 from collections.abc import Callable
@@ -46,7 +47,8 @@ from drivesim.common.messages import (
 from drivesim.common.runtime import wait_until
 from drivesim.common.topics import topic
 from drivesim.services.platform.service import PlatformParams
-from tests.conftest import Rig
+from tests.conftest import Rig, child_env
+from tests.load.flood import FLOOD_MARK
 from tests.platform.platform_sim import check_frames
 
 TIMING_ACCEPTANCE = pytest.mark.skipif(
@@ -93,10 +95,16 @@ class Run:
     def __init__(self, bus: Bus) -> None:
         self.bus = bus
         self.raw: dict[str, list[tuple[str, bytes, int]]] = {name: [] for name in self.TOPICS}
+        self.flooded = 0  # flood samples seen on these keys, and left out
         for name in self.TOPICS:
             bus.subscribe_raw(topic(name).pattern(bus.rig), functools.partial(self._keep, name))
 
     def _keep(self, name: str, sample: Any) -> None:
+        # The flood beside the run (tests/load/flood.py) marks its puts; its junk on these keys is
+        # what the platform must survive, not what this test counts.
+        if sample.attachment is not None and sample.attachment.to_bytes() == FLOOD_MARK:
+            self.flooded += 1
+            return
         if sample.kind == zenoh.SampleKind.PUT:
             self.raw[name].append((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
 
@@ -196,7 +204,12 @@ def emulator_writes(bus: Bus) -> tuple[list[list[float]], int]:
 
 
 @TIMING_ACCEPTANCE
-def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limits(rig: Rig, tmp_path: Path) -> None:
+@pytest.mark.parametrize("flood", [False, True], ids=["alone", "beside-the-flood"])
+def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limits(
+    rig: Rig, tmp_path: Path, flood: bool
+) -> None:
+    """``beside-the-flood``: with tests/load/flood.py putting malformed and extreme messages on
+    every key the rig reads, from the seat going ACTIVE to the end of the kills."""
     t_start = time.monotonic()
     link = str(tmp_path / f"smc3-{uuid.uuid4().hex[:6]}")
     rig.drivesim("run", "emulator", "--set", f'link="{link}"')
@@ -227,6 +240,13 @@ def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limit
         assert run.latest is not None
         first_frame = run.latest.frame + 1
         print(f"\nhot-swap: stack up and ACTIVE after {time.monotonic() - t_start:.1f} s")
+        flooder = None
+        if flood:
+            flooder = subprocess.Popen(
+                [sys.executable, "-m", "tests.load.flood", "--rig", rig.name, "--router", rig.router,
+                 "--seconds", "600"],
+                env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            )  # fmt: skip
 
         # -- 50 round trips ----------------------------------------------------------------
         # A stalled instance (this box has two cores) may be failed over from by the platform
@@ -281,6 +301,11 @@ def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limit
             s = run.latest
             assert s is not None and s.active_source == standby, s
         kill_s = time.monotonic() - t0
+        if flooder is not None:
+            flooder.terminate()
+            flood_out, flood_err = flooder.communicate(timeout=10)
+            print(f"hot-swap: the flood ran beside it ({run.flooded} flood samples on the test's keys "
+                  f"left out) {flood_out.strip()} {flood_err.strip()[-300:]}")  # fmt: skip
 
         # -- the end of the run: everything up to the last frame seen has had its chance ---------
         last_frame = run.last_frame("physics")

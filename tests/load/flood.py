@@ -8,6 +8,10 @@ of the registry that a service reads — including made-up cueing instance names
 built once, before the flood starts, so the flood runs at the session's own rate.
 
 Loopback only: the router endpoint must be on this machine.
+
+Every put carries the attachment ``FLOOD_MARK``. No service reads attachments, so the flood hits
+them in full; the mark is for a test watching the bus beside it (the hot-swap run with the flood),
+which must tell the rig's own messages from the flood's when it counts frames.
 """
 
 from __future__ import annotations
@@ -17,7 +21,9 @@ import dataclasses
 import enum
 import json
 import random
+import signal
 import sys
+import threading
 import time
 import types
 import typing
@@ -30,6 +36,7 @@ from drivesim.common.config import is_loopback
 from drivesim.common.messages.base import Struct, encode_reference
 from drivesim.common.topics import TOPICS, Kind
 
+FLOOD_MARK = b"drivesim-test-flood"
 HUGE_TEXT = "x" * 20_000  # a few payloads are large; most are small, so the rate stays high
 FLOATS = (1e308, -1e308, 5e-324, -0.0, 1e12, -1e12, 3.0)
 INTS = (2**63 - 1, -(2**63), -1, 0, 2**31)
@@ -124,7 +131,10 @@ class FloodResult:
         return self.sent / self.seconds if self.seconds else 0.0
 
 
-def flood(rig: str, router: str, seconds: float, *, seed: int = 1, pool: int = 64) -> FloodResult:
+def flood(
+    rig: str, router: str, seconds: float, *, seed: int = 1, pool: int = 64, stop: threading.Event | None = None
+) -> FloodResult:
+    """Flood for ``seconds``, or until ``stop`` is set."""
     if not is_loopback(router):
         raise SystemExit(f"{router}: the flood only ever targets this machine (loopback)")
     rng = random.Random(seed)
@@ -143,12 +153,12 @@ def flood(rig: str, router: str, seconds: float, *, seed: int = 1, pool: int = 6
         while True:
             pub, pool_of_key = pubs[i % len(pubs)]
             try:
-                pub.put(pool_of_key[(i // len(pubs)) % len(pool_of_key)])
+                pub.put(pool_of_key[(i // len(pubs)) % len(pool_of_key)], attachment=FLOOD_MARK)
                 sent += 1
             except Exception:  # a refused put counts; the flood goes on
                 errors += 1
             i += 1
-            if i % 256 == 0 and time.monotonic() >= end:
+            if i % 256 == 0 and (time.monotonic() >= end or (stop is not None and stop.is_set())):
                 break
         elapsed = time.monotonic() - start
     return FloodResult(sent=sent, seconds=elapsed, keys=len(keys), errors=errors)
@@ -161,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=60.0, help="how long to flood (default 60)")
     p.add_argument("--seed", type=int, default=1)
     args = p.parse_args(argv)
-    r = flood(args.rig, args.router, args.seconds, seed=args.seed)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())  # stopped early: still say what was sent
+    r = flood(args.rig, args.router, args.seconds, seed=args.seed, stop=stop)
     print(f"flood: {r.sent} messages on {r.keys} keys in {r.seconds:.1f} s ({r.rate:.0f}/s), {r.errors} refused")
     return 0
 
