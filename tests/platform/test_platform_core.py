@@ -1,4 +1,5 @@
 import math
+import os
 
 import pytest
 from hypothesis import given, settings
@@ -317,7 +318,10 @@ class CoreMachine(RuleBasedStateMachine):
         check_frames(self.rig.plant.frames, CFG.limits, CFG.kinematics)
 
 
-CoreMachine.TestCase.settings = settings(max_examples=60, stateful_step_count=30, deadline=None)
+# R17 asks for >= 5000 sequences: DRIVESIM_R17_SEQUENCES=5000 by hand (about ten minutes); CI runs 60.
+CoreMachine.TestCase.settings = settings(
+    max_examples=int(os.environ.get("DRIVESIM_R17_SEQUENCES", "60")), stateful_step_count=30, deadline=None
+)
 test_core_state_machine = CoreMachine.TestCase
 
 
