@@ -140,6 +140,7 @@ class SourceSelector:
         self.latest_physics_frame = -1
         self._stale_counted = -1
         self._lag_reported: str | None = None  # the instance whose lag was reported (once)
+        self._lag_reported_frame = -1  # its newest frame when it was reported
         self._last_pose: SeatPose | None = None  # the pose last handed out
         self._events: list[SelectorEvent] = []
 
@@ -239,8 +240,8 @@ class SourceSelector:
             return  # a still seat misses nothing (at start the first states come before commands)
         missed = self.latest_physics_frame - src.frame
         if missed < self.failover_missed_frames:
-            if self._lag_reported == self.active:
-                self._lag_reported = None  # caught up: a new lag will be reported again
+            if self._lag_reported == self.active and src.frame > self._lag_reported_frame:
+                self._lag_reported = None  # it spoke again and caught up: a new lag is reported again
             return
         if self._lag_reported == self.active:
             return
@@ -347,6 +348,9 @@ class SourceSelector:
             self.use(standby, now_ns, f"failover: {why}", failover=True)
             return
         self._events.append(SelectorEvent("cueing_lost", why, self.active, self.term))
-        # Report this lag once, not at every step, until the instance catches up; the watchdog
-        # parks. Should the instance speak again, it is still the one followed.
+        # Report this loss once, not at every step (nor again as missed frames after a vanished
+        # token), until the instance speaks again and catches up; the watchdog parks. Should the
+        # instance speak again, it is still the one followed.
         self._lag_reported = self.active
+        lost = self.sources.get(self.active)
+        self._lag_reported_frame = lost.frame if lost is not None else -1

@@ -139,6 +139,23 @@ def test_a_silent_or_absent_instance_is_refused_by_use_and_by_failover() -> None
     assert len(rig.out) == handed_out  # nothing more handed out
 
 
+def test_a_lost_instance_without_a_standby_is_reported_once_until_it_speaks_again() -> None:
+    """A vanished token, then the frames it misses, are one loss: one ``cueing_lost``. Once it
+    speaks again and catches up, a new loss is reported again."""
+    rig = Rig(standby="")
+    rig.run(90)
+    rig.vanish("study")
+    rig.run(30)  # the missed frames pile up past failover_missed_frames
+    assert [e for e in rig.events if e.startswith("cueing_lost")] == ["cueing_lost: cueing/study vanished"]
+    rig.sel.liveness("study", True, rig.now)
+    rig.sending.add("study")
+    rig.run(10)
+    rig.sending.discard("study")  # stops again, token still live: a new loss, by missed frames
+    rig.run(10)
+    lost = [e for e in rig.events if e.startswith("cueing_lost")]
+    assert len(lost) == 2 and "missed" in lost[1], lost
+
+
 def test_an_instance_that_comes_back_never_takes_control() -> None:
     rig = Rig()
     rig.run(90)
