@@ -59,8 +59,10 @@ TIMING_ACCEPTANCE = pytest.mark.skipif(
 
 pytestmark = pytest.mark.slow
 
-ROUND_TRIPS = 50  # study -> classical -> study: 100 switches
-KILLS = 20
+# R7 asks for 200 kills: DRIVESIM_HOTSWAP_KILLS=200 by hand (about 3 minutes more).
+ROUND_TRIPS = int(os.environ.get("DRIVESIM_HOTSWAP_ROUND_TRIPS", "50"))  # study -> classical -> study
+KILLS = int(os.environ.get("DRIVESIM_HOTSWAP_KILLS", "20"))
+PARK_CYCLES = 5  # kills with no standby: the watchdog parks, a restart and an arm bring the seat back
 CROSSFADE_S = 0.25
 ALGORITHMS = {"study": "study", "classical": "classical"}
 RESTART_NICE = 10  # a restarted instance starts behind the running chain (see start_cueing)
@@ -203,6 +205,43 @@ def emulator_writes(bus: Bus) -> tuple[list[list[float]], int]:
             return writes, int(str(reply.result["incomplete"]))
 
 
+def start_stack(rig: Rig, tmp_path: Path, standby: str) -> dict[str, subprocess.Popen[bytes]]:
+    """Emulator, platform (following ``study``), physics at 90 Hz, the scripted driver and both
+    cueing instances, each its own process; returns the cueing processes by name."""
+    link = str(tmp_path / f"smc3-{uuid.uuid4().hex[:6]}")
+    rig.drivesim("run", "emulator", "--set", f'link="{link}"')
+    rig.drivesim(
+        "run", "platform", "--set", f'serial_port="{link}"', "--set", f'standby="{standby}"',
+        "--set", f"crossfade_s={CROSSFADE_S}",
+    )  # fmt: skip
+    rig.drivesim("run", "physics", "--set", "rate_hz=90", "--set", "lockstep=false")
+    rig.drivesim("run", "input", "--set", 'backend="scripted"')
+    return {name: start_cueing(rig, name) for name in ALGORITHMS}
+
+
+def in_mode(run: Run, mode: PlatformMode) -> Callable[[], bool]:
+    return lambda: run.state_is(lambda s: s.mode is mode)
+
+
+def first_seen(run: Run, mode: PlatformMode, after_ns: int) -> int:
+    """When the test first received a state in ``mode`` after ``after_ns`` (monotonic ns)."""
+    for key, payload, recv_ns in list(run.raw["platform_state"]):
+        if recv_ns > after_ns and decode(PlatformState, payload, key).mode is mode:
+            return recv_ns
+    raise AssertionError(f"no {mode.value} state after the kill")
+
+
+def arm_until_active(bus: Bus, run: Run) -> None:
+    replies: list[ControlReply] = []
+
+    def armed() -> bool:
+        replies.append(control(bus, "platform", "arm"))
+        return replies[-1].ok
+
+    assert wait_until(armed, 10.0, interval_s=0.2), replies[-1].error
+    assert wait_until(lambda: run.state_is(lambda s: s.mode is PlatformMode.ACTIVE), 20.0), run.diagnose()
+
+
 @TIMING_ACCEPTANCE
 @pytest.mark.parametrize("flood", [False, True], ids=["alone", "beside-the-flood"])
 def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limits(
@@ -211,15 +250,7 @@ def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limit
     """``beside-the-flood``: with tests/load/flood.py putting malformed and extreme messages on
     every key the rig reads, from the seat going ACTIVE to the end of the kills."""
     t_start = time.monotonic()
-    link = str(tmp_path / f"smc3-{uuid.uuid4().hex[:6]}")
-    rig.drivesim("run", "emulator", "--set", f'link="{link}"')
-    rig.drivesim(
-        "run", "platform", "--set", f'serial_port="{link}"', "--set", 'standby="classical"',
-        "--set", f"crossfade_s={CROSSFADE_S}",
-    )  # fmt: skip
-    rig.drivesim("run", "physics", "--set", "rate_hz=90", "--set", "lockstep=false")
-    rig.drivesim("run", "input", "--set", 'backend="scripted"')
-    procs = {name: start_cueing(rig, name) for name in ALGORITHMS}
+    procs = start_stack(rig, tmp_path, standby="classical")
     params = PlatformParams()
     limits = params.safety_config().limits
     kin = params.safety_config().kinematics
@@ -229,14 +260,7 @@ def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limit
         # -- up and armed -----------------------------------------------------------------
         assert wait_until(lambda: run.state_is(lambda s: s.link_ok), 30.0), run.diagnose()
         assert wait_publishing(run, "study", -1, 40.0) and wait_publishing(run, "classical", -1, 40.0)
-        arm_replies: list[ControlReply] = []
-
-        def armed() -> bool:
-            arm_replies.append(control(bus, "platform", "arm"))
-            return arm_replies[-1].ok
-
-        assert wait_until(armed, 10.0, interval_s=0.2), arm_replies[-1].error
-        assert wait_until(lambda: run.state_is(lambda s: s.mode is PlatformMode.ACTIVE), 20.0), run.latest
+        arm_until_active(bus, run)
         assert run.latest is not None
         first_frame = run.latest.frame + 1
         print(f"\nhot-swap: stack up and ACTIVE after {time.monotonic() - t_start:.1f} s")
@@ -430,3 +454,52 @@ def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limit
     # streams' own steps (a switch without a crossfade steps by the difference of the two).
     assert max(at_switch.values()) <= max(steady) + JUMP_MARGIN_DEG, sorted(at_switch.items(), key=lambda i: -i[1])[:5]
     print(f"hot-swap: whole test {time.monotonic() - t_start:.1f} s")
+
+
+@TIMING_ACCEPTANCE
+def test_without_a_standby_a_killed_instance_parks_the_seat_and_a_restart_and_arm_bring_it_back(
+    rig: Rig, tmp_path: Path
+) -> None:
+    """R7's other half: ``kill -9`` of the followed instance with no standby. The platform reports
+    the instance lost and its watchdog parks the seat (never a FAULT); the instance restarted, it
+    is followed again only after the operator arms, and the seat soft-starts back to ACTIVE.
+    Every target the emulator received keeps the envelope's limits."""
+    procs = start_stack(rig, tmp_path, standby="")
+    params = PlatformParams()
+    limits, kin = params.safety_config().limits, params.safety_config().kinematics
+    with rig.client() as bus:
+        run = Run(bus)
+        assert wait_until(lambda: run.state_is(lambda s: s.link_ok), 30.0), run.diagnose()
+        assert wait_publishing(run, "study", -1, 40.0)
+        arm_until_active(bus, run)
+        park_ms: list[float] = []
+        for _ in range(PARK_CYCLES):
+            s = run.latest
+            assert s is not None and s.active_source == "study", s
+            kill_ns = time.monotonic_ns()
+            procs["study"].send_signal(signal.SIGKILL)
+            procs["study"].wait()
+            assert wait_until(in_mode(run, PlatformMode.PARKING), 2.0), run.diagnose()
+            park_ms.append((first_seen(run, PlatformMode.PARKING, kill_ns) - kill_ns) / 1e6)
+            assert wait_until(in_mode(run, PlatformMode.PARKED), 10.0), run.diagnose()
+            procs["study"] = start_cueing(rig, "study", nice=RESTART_NICE)
+            assert wait_publishing(run, "study", run.last_frame("physics"), 30.0), "cueing/study did not come back"
+            assert in_mode(run, PlatformMode.PARKED)(), "a restarted instance moved the seat"
+            arm_until_active(bus, run)
+        events = [m for m, _ in run.decoded("platform_events")]
+        writes, incomplete = emulator_writes(bus)
+    states = [m for m, _ in run.decoded("platform_state")]
+    lost = [e for e in events if e.reason == "cueing_lost"]
+    print(
+        f"\nhot-swap, no standby: {PARK_CYCLES} kills; PARKING seen {min(park_ms):.0f}-{max(park_ms):.0f} ms after "
+        f"the kill; cueing_lost events {len(lost)}; emulator writes {len(writes)}"
+    )
+    assert not [s for s in states if s.mode is PlatformMode.FAULT], "a kill without a standby faulted the seat"
+    assert len(lost) >= PARK_CYCLES
+    assert incomplete == 0
+    period_ns = round(limits.frame_period_s * 1e9)
+    idx = [1 + "ABC".index(m.channel) for m in kin.motors]
+    t0 = writes[0][0]
+    slots = [round((w[0] - t0) * 1e9 / period_ns) for w in writes]
+    by_motor = [(int(w[idx[0]]), int(w[idx[1]]), int(w[idx[2]])) for w in writes]
+    check_frames([(k * period_ns, c) for k, c in zip(slots, by_motor, strict=True)], limits, kin)
