@@ -16,7 +16,8 @@ services would bypass it. Deny by default; what is allowed, on ``drivesim/<rig>/
   state key; readings move nothing.
 - **queryables**: each identity serves ``status/``, ``control/`` and ``alive/`` under its own
   name only; ``status`` may be queried by everyone authenticated, ``control`` only by the
-  topic's registered readers (``experiment``, ``operator``).
+  topic's registered readers (``experiment``, ``operator``, and ``viewer`` for its operator page,
+  whose every action needs the operator token).
 - **egress** from the router: everything under the rig prefix (what reaches the router has
   already passed the ingress rules above).
 

@@ -221,7 +221,9 @@ TOPICS: tuple[Topic, ...] = (
     ),
     Topic(
         "control", "control/{service}/{instance}", ControlReply, Kind.QUERY, None, _QUERY, False,
-        ("*",), ("experiment", "operator"),
+        # The viewer asks on behalf of its operator page (every action there needs the operator
+        # token, and beyond loopback HTTPS): without it a secured rig's ARM and RESET buttons failed.
+        ("*",), ("experiment", "operator", "viewer"),
         "Queryable: control operations (params.get, params.set, and per-service operations).",
         request_type=ControlRequest,
     ),

@@ -59,9 +59,9 @@ def test_every_published_key_is_put_only_by_its_registered_publishers(t: Topic) 
         assert G.permits(identity, "ingress", PUT, key) is (identity in t.publishers), (identity, key)
 
 
-def test_control_only_by_experiment_and_operator_status_by_everyone() -> None:
+def test_control_only_by_experiment_operator_and_viewer_status_by_everyone() -> None:
     askers = set(topic("control").subscribers)
-    assert askers == {"experiment", "operator"}
+    assert askers == {"experiment", "operator", "viewer"}  # the viewer for its operator page
     for identity in IDS:
         for service in ("platform", "physics"):
             assert G.permits(identity, "ingress", QUERY, k(f"control/{service}/main")) is (identity in askers)
