@@ -56,6 +56,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 from drivesim.common.messages import PlatformMode as Mode  # the modes, defined once with the wire type
+from drivesim.common.percentile import percentile
 from drivesim.services.platform import smc3
 from drivesim.services.platform.envelope import (
     NS_PER_S,
@@ -641,8 +642,8 @@ class SafetyController:
                 self._steer_ns = 0
                 return 0
             # Each arrival's phase relative to the slots, in (-T/2, T/2]: > 0 came after its slot.
-            late = sorted(((a - ref + half) % slot) - half for a in arrivals)
-            self._steer_ns = late[min(len(late) - 1, (99 * len(late)) // 100)] + PHASE_MARGIN_NS
+            late = [((a - ref + half) % slot) - half for a in arrivals]
+            self._steer_ns = int(percentile(late, 99, rule="above")) + PHASE_MARGIN_NS
         step = max(-PHASE_STEP_NS, min(PHASE_STEP_NS, self._steer_ns))
         self._steer_ns -= step
         return step
