@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from drivesim.common.clock import RateKeeper
 from drivesim.common.config import ConfigError, Params, param
 from drivesim.common.messages import Controls, GearSelector, Message, VehicleState, WheelFeedback
 from drivesim.common.runtime import Core, Inbox, Input, Output
@@ -189,8 +190,8 @@ class InputService(Core):
             except ValueError as exc:
                 raise ConfigError(str(exc), "profile") from None
             self.backend = make_backend(p, profile)  # opened in start(), not here: config tools build cores too
-        self._period_ns = round(1e9 / p.rate_hz)
-        self._next_tick_ns: int | None = None
+        # The own timer's grid (from start()); it waits in the shell's loop, so no clock of its own.
+        self._ticks: RateKeeper | None = None
         self._last_step_ns: int | None = None
         self._state: VehicleState | None = None
         self._state_stamp_ns = 0
@@ -214,11 +215,15 @@ class InputService(Core):
         if self.backend is not None:
             self.backend.set_rumble_band((min(self.curve.frequencies_hz), max(self.curve.frequencies_hz)))
             self.backend.open(now_ns)
-        self._next_tick_ns = now_ns
+        self._ticks = RateKeeper(self.p.rate_hz, None, start_ns=now_ns)
         return []
 
+    def next_tick_ns(self) -> int | None:
+        """When the own timer's next tick is due (None: not started)."""
+        return self._ticks.next_deadline_ns() if self._ticks is not None else None
+
     def next_wakeup_ns(self, now_ns: int) -> int | None:
-        tick = self._next_tick_ns
+        tick = self.next_tick_ns()
         if tick is None or self._state_recv_ns is None or not self._physics_live(now_ns):
             return tick
         # Physics is running: an own tick then only sends the vibration when it is due (the
@@ -231,13 +236,17 @@ class InputService(Core):
             due = min(due, self._next_feedback_ns)
         if due <= tick:
             return tick
-        return tick + -(-(due - tick) // self._period_ns) * self._period_ns
+        assert self._ticks is not None
+        period = self._ticks.period_ns
+        return tick + -(-(due - tick) // period) * period
 
     def params_changed(self, changed: dict[str, Any]) -> None:
         p = self.p
         self.throttle_filter.tau_s = p.throttle_tau_s
         self.brake_filter.tau_s = p.brake_tau_s
-        self._period_ns = round(1e9 / p.rate_hz)
+        if "rate_hz" in changed and self._ticks is not None:
+            # The new rate's grid starts at the tick already due, as the old one would have run it.
+            self._ticks = RateKeeper(p.rate_hz, None, start_ns=self._ticks.next_deadline_ns())
         self.curve = p.curve()
         if self.backend is not None:
             self.backend.set_rumble_band((min(self.curve.frequencies_hz), max(self.curve.frequencies_hz)))
@@ -254,11 +263,10 @@ class InputService(Core):
             self._state = self._plausible(fresh.msg)
             self._state_recv_ns = fresh.recv_ns
             self._state_stamp_ns = fresh.publish_ns
-        if self._next_tick_ns is not None and now_ns >= self._next_tick_ns:
-            # Absolute grid: the next tick after now, past any slept through (next_wakeup_ns)
-            # or missed in a stall (skipped, not made up in a burst).
-            period = self._period_ns
-            self._next_tick_ns += ((now_ns - self._next_tick_ns) // period + 1) * period
+        if self._ticks is not None and now_ns >= self._ticks.next_deadline_ns():
+            # Absolute grid: the tick due now is claimed, and with it any slept through
+            # (next_wakeup_ns) or missed in a stall (skipped, not made up in a burst).
+            self._ticks.take(now_ns)
         if fresh is None and self._physics_live(now_ns):
             # Physics is running: one set of controls per frame is what it reads, so the own
             # timer stays quiet (it is for when no frames arrive) and the recording is not doubled.

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from drivesim.common.clock import RateKeeper
 from drivesim.common.messages import (
     ExperimentPhaseKind,
     ExperimentState,
@@ -188,8 +189,8 @@ class ViewerCore:
         self.pivot_from_eye = list(pivot_from_eye)
         self.skew = SkewMeter()
         self.xr = XrTally()
-        self._period_ns = int(1e9 / scene_rate_hz)
-        self._next_ns = 0
+        # The scene's grid; anchored by start() (or the first step), waited on by the shell's loop.
+        self._scene = RateKeeper(scene_rate_hz, None)
         n = int(plot_window_s * scene_rate_hz) + 1
         self._plot: dict[str, collections.deque[float]] = {
             k: collections.deque(maxlen=n) for k in ("t", "fx", "fx_cue", "fy", "fy_cue", "speed")
@@ -262,14 +263,14 @@ class ViewerCore:
     # ------------------------------------------------------------ the loop
 
     def start(self, now_ns: int) -> None:
-        self._next_ns = now_ns
+        self._scene = RateKeeper(self._scene.rate_hz, None, start_ns=now_ns)
 
     def next_wakeup_ns(self) -> int:
-        return self._next_ns
+        return self._scene.next_deadline_ns() if self._scene.start_ns is not None else 0
 
     def due(self, now_ns: int) -> bool:
         """Whether a step at ``now_ns`` updates the view (and so wants this step's frames)."""
-        return now_ns >= self._next_ns
+        return now_ns >= self.next_wakeup_ns()
 
     def cueing_alive(self, instance: str, alive: bool) -> None:
         (self._cueing.add if alive else self._cueing.discard)(instance)
@@ -286,7 +287,7 @@ class ViewerCore:
         self._take_events(inputs.physics_events, inputs.platform_events)
         if not self.due(now_ns):
             return ViewerStep(self.take_outputs(), notices=self._take_notices())
-        self._next_ns = max(self._next_ns + self._period_ns, now_ns - self._period_ns)
+        self._scene.take(now_ns)  # after a stall: the grid's next point, never at once again
         for st in inputs.platform_states:
             self.skew.add_write(st.command_frame, st.write_stamp_ns)
             self._platform = st

@@ -14,6 +14,7 @@ from drivesim.common.messages import EngagedHeartbeat
 from drivesim.common.runtime import Inbox
 from drivesim.services.experiment.engage import EngageBeacon
 from drivesim.services.experiment.service import ExperimentParams, ExperimentService
+from tests.support.grid import assert_n_ticks, assert_on_grid, drive, lateness
 
 MS = 1_000_000
 PERIOD = 100 * MS
@@ -78,3 +79,29 @@ def test_without_a_session_it_says_not_engaged(tmp_path: Path) -> None:
     svc = _service(tmp_path, participant="")
     beats = _heartbeats(svc.start(0))
     assert [(b.engaged, b.why) for b in beats] == [(False, "no session")]
+
+
+def _beats(late_ns: list[int]) -> tuple[list[int], list[int]]:
+    beacon = EngageBeacon(PERIOD)
+    assert beacon.due(0, True)  # the first beat starts the grid
+
+    def beat(now: int) -> bool:
+        return beacon.due(now, True)
+
+    steps, ticks = drive(lambda _now: beacon.next_ns, beat, 0, late_ns)
+    return [0, *steps], [0, *ticks]
+
+
+@settings(max_examples=60, deadline=None)
+@given(lateness(PERIOD, stalls=False))
+def test_the_heartbeat_keeps_its_grid_when_steps_come_late(late_ns: list[int]) -> None:
+    steps, beats = _beats(late_ns)
+    assert_on_grid(0, PERIOD, steps, beats)
+    assert_n_ticks(0, PERIOD, steps, beats)
+
+
+@settings(max_examples=60, deadline=None)
+@given(lateness(PERIOD, stalls=True))
+def test_after_a_stall_the_heartbeat_skips_what_it_missed_and_keeps_its_grid(late_ns: list[int]) -> None:
+    steps, beats = _beats(late_ns)
+    assert_on_grid(0, PERIOD, steps, beats)

@@ -127,7 +127,7 @@ def _run_with_frames(sleep_through: bool) -> tuple[int, list[tuple[int, str, str
     outputs: list[tuple[int, str, str]] = []
     steps = now = 0
     while now < 2_000_000_000:
-        wake = core.next_wakeup_ns(now) if sleep_through else core._next_tick_ns
+        wake = core.next_wakeup_ns(now) if sleep_through else core.next_tick_ns()
         assert wake is not None
         inbox = Inbox()
         if frames and frames[0] <= wake:

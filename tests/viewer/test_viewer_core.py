@@ -8,6 +8,7 @@ import dataclasses
 import math
 
 import pytest
+from hypothesis import given, settings
 
 from drivesim.common.messages import (
     ExperimentPhaseKind,
@@ -24,6 +25,7 @@ from drivesim.common.world.vehicle import GRAVITY
 from drivesim.services.viewer.core import ACTIONS, DrawnReport, ViewerCore, ViewerInputs
 from tests.cueing.states import vehicle_state
 from tests.lsl.session import experiment_state
+from tests.support.grid import assert_n_ticks, assert_on_grid, drive, lateness
 from tests.support.messages import all_of, platform_state
 
 PERIOD_NS = 100_000_000  # the core below runs at 10 Hz
@@ -150,3 +152,27 @@ def test_cueing_instances_are_the_live_ones_and_the_one_the_platform_follows() -
     following = dataclasses.replace(platform_state(), active_source="c")
     core.step(0, ViewerInputs(platform_states=[following]))
     assert core.cueing_instances() == ("b", "c") and core.status_detail()["cueing_instances"] == ["b"]
+
+
+def _scene_updates(late_ns: list[int]) -> tuple[list[int], list[int]]:
+    core = make_core()
+
+    def updated(now: int) -> bool:
+        return core.step(now, ViewerInputs(operator_open=True)).snapshot is not None
+
+    return drive(lambda _now: core.next_wakeup_ns(), updated, 0, late_ns)
+
+
+@settings(max_examples=60, deadline=None)
+@given(lateness(PERIOD_NS, stalls=False))
+def test_the_scene_loop_keeps_its_grid_when_steps_come_late(late_ns: list[int]) -> None:
+    steps, updates = _scene_updates(late_ns)
+    assert_on_grid(0, PERIOD_NS, steps, updates)
+    assert_n_ticks(0, PERIOD_NS, steps, updates)
+
+
+@settings(max_examples=60, deadline=None)
+@given(lateness(PERIOD_NS, stalls=True))
+def test_after_a_stall_the_scene_is_not_updated_twice_in_a_row(late_ns: list[int]) -> None:
+    steps, updates = _scene_updates(late_ns)
+    assert_on_grid(0, PERIOD_NS, steps, updates)
