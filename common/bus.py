@@ -131,9 +131,9 @@ class RateMeter:
     def mark(self, now_ns: int) -> None:
         self._times.append(now_ns)
 
-    def rate_hz(self, now_ns: int) -> float:
+    def rate_hz(self, now_ns: int, window_ns: int = 2_000_000_000) -> float:
         times = list(self._times)
-        recent = [t for t in times if now_ns - t < 2_000_000_000]
+        recent = [t for t in times if now_ns - t < window_ns]
         if len(recent) < 2 or recent[-1] == recent[0]:
             return 0.0
         return (len(recent) - 1) * 1e9 / (recent[-1] - recent[0])

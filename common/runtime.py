@@ -27,7 +27,7 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
@@ -39,6 +39,7 @@ from drivesim.common.bus import (
     Counters,
     LogLimiter,
     Publisher,
+    RateMeter,
     Received,
     Subscriber,
     Waker,
@@ -54,7 +55,7 @@ from drivesim.common.messages import (
     Status,
     build_schema_hash,
 )
-from drivesim.common.topics import check_name
+from drivesim.common.topics import Topic, check_name, rate_off, rate_window_ns, topic
 from drivesim.common.version import VERSION
 
 log = logging.getLogger("drivesim.runtime")
@@ -291,6 +292,8 @@ class ServiceShell:
         self._pending_lock = threading.Lock()
         self._subs: dict[str, Subscriber[Any]] = {}
         self._pubs: dict[str, Publisher[Any] | BackgroundPublisher[Any]] = {}
+        self._pub_keys: dict[str, tuple[Topic, str]] = {}  # output name: its registry entry and relative key
+        self._running_ns: int | None = None  # when the core started running (rates are judged after a window)
         self._background: dict[str, BackgroundPublisher[Any]] = {}
         self._has_triggers = False
         self._consecutive_errors = 0
@@ -334,6 +337,8 @@ class ServiceShell:
                 self._pubs[name] = self._background[name] = self.bus.background_publisher(out.topic, **out.values)
             else:
                 self._pubs[name] = self.bus.publisher(out.topic, **out.values)
+            t = topic(out.topic)
+            self._pub_keys[name] = (t, t.key.format(**out.values))
         self._params_pub = self.bus.publisher("params", service=self.service, instance=self.instance)
         self.bus.queryable("status", self._on_status, service=self.service, instance=self.instance)
         self.bus.queryable("control", self._on_control, service=self.service, instance=self.instance)
@@ -397,8 +402,13 @@ class ServiceShell:
             rates_hz=rates,
             counters=counters,
             last_error=self.core.last_error or self.last_error,
-            detail=self.core.status_detail(),
+            detail={**self.core.status_detail(), "rates": self._topic_rates(now)},
         )
+
+    def _topic_rates(self, now_ns: int) -> dict[str, dict[str, Any]]:
+        running_for = None if self._running_ns is None else now_ns - self._running_ns
+        published = ((t, key, self._pubs[name].rate) for name, (t, key) in self._pub_keys.items())
+        return topic_rates(published, now_ns, running_for)
 
     def _on_control(self, request: Message | None, _params: str) -> ControlReply:
         if not isinstance(request, ControlRequest):
@@ -581,6 +591,7 @@ class ServiceShell:
         self._publish(self.core.start(self.clock.now_ns()))
         self._send_calls()
         self.lifecycle = Lifecycle.RUNNING
+        self._running_ns = self.clock.now_ns()
         log.info("%s/%s running on rig %s", self.service, self.instance, self.bus.rig)
         self._go_realtime()
         if ready:
@@ -652,6 +663,24 @@ class ServiceShell:
             self.inbox.clear_step()
         self._publish(outputs)
         self._send_calls()
+
+
+def topic_rates(
+    published: Iterable[tuple[Topic, str, RateMeter]], now_ns: int, running_for_ns: int | None
+) -> dict[str, dict[str, Any]]:
+    """Per key a service publishes (relative to the rig): the registry's declared rate next to the
+    measured one, and, for a periodic key once the service has run for a whole measuring window
+    (``running_for_ns``; None: not running), whether the measured rate is off the declared one.
+    Status carries it as ``detail["rates"]``; ``drivesim status`` shows the keys that are off."""
+    rates: dict[str, dict[str, Any]] = {}
+    for t, key, meter in published:
+        window = rate_window_ns(t)
+        measured = meter.rate_hz(now_ns, window)
+        entry: dict[str, Any] = {"declared_hz": t.rate_hz, "measured_hz": round(measured, 1)}
+        if t.rate_hz is not None and running_for_ns is not None and running_for_ns >= window:
+            entry["off"] = rate_off(t, measured)
+        rates[key] = entry
+    return rates
 
 
 def install_stop_signals(shell_stop: Callable[[], None]) -> None:

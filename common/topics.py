@@ -76,7 +76,7 @@ class Topic:
     key: str  # relative key template, e.g. "cueing/{instance}/command"
     msg_type: type[Message] | None  # payload type; for a queryable, the reply type; None for liveliness
     kind: Kind
-    rate_hz: float | None  # expected rate; None = on change / on demand
+    rate_hz: float | None  # expected rate; None = on change / on demand (an event key)
     qos: Qos
     recorded: bool
     publishers: tuple[str, ...]  # services that put on it (or serve it, for queryables)
@@ -86,6 +86,8 @@ class Topic:
     subscribers: tuple[str, ...]
     doc: str
     request_type: type[Message] | None = None  # for queryables: the request payload
+    # Besides every 1/rate_hz, also at once on a change: rate_hz is then the least rate.
+    also_on_change: bool = False
 
     @property
     def placeholders(self) -> tuple[str, ...]:
@@ -183,6 +185,7 @@ TOPICS: tuple[Topic, ...] = (
         "engaged_heartbeat", "experiment/{instance}/engaged", EngagedHeartbeat, Kind.PUB, 10.0, _STATE, True,
         ("experiment",), ("platform",),
         "The supervisor's engaged heartbeat (R13): should the seat be moving now; 10 Hz and at once on a change.",
+        also_on_change=True,
     ),
     Topic(
         "recorder_events", "recorder/events", RecorderEvent, Kind.PUB, None, _RECORD, True,
@@ -193,6 +196,7 @@ TOPICS: tuple[Topic, ...] = (
         "experiment_state", "experiment/state", ExperimentState, Kind.PUB, 1.0, _RECORD, True,
         ("experiment",), ("viewer", "lsl"),
         "The session's protocol step, lap, exposure time and what the operator is asked for; on change and 1 Hz.",
+        also_on_change=True,
     ),
     Topic(
         "experiment_ssq", "experiment/ssq", SsqRecord, Kind.PUB, None, _RECORD, True,
@@ -235,6 +239,30 @@ TOPICS: tuple[Topic, ...] = (
 )  # fmt: skip
 
 BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
+
+
+# A periodic key whose measured rate is more than this fraction off its rate_hz (below it, for an
+# also_on_change key) is shown as off by `drivesim status`.
+RATE_TOLERANCE = 0.2
+RATE_WINDOW_NS = 2_000_000_000  # the rate meters' window; at least five periods of a slow key
+
+
+def rate_window_ns(t: Topic) -> int:
+    """Over how long a key's rate is measured: at least five of its periods, so the lateness of
+    the first and last message in the window (up to a third of a period) stays within the
+    tolerance for a 1 Hz key too."""
+    if t.rate_hz is None:
+        return RATE_WINDOW_NS
+    return max(RATE_WINDOW_NS, round(5e9 / t.rate_hz))
+
+
+def rate_off(t: Topic, measured_hz: float) -> bool:
+    """Whether ``measured_hz`` is off the key's declared rate; never for an event key."""
+    if t.rate_hz is None:
+        return False
+    if measured_hz < t.rate_hz * (1.0 - RATE_TOLERANCE):
+        return True
+    return not t.also_on_change and measured_hz > t.rate_hz * (1.0 + RATE_TOLERANCE)
 
 
 def topic(name: str) -> Topic:

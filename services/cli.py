@@ -394,6 +394,7 @@ def cmd_status(args: argparse.Namespace) -> int:
                 "last_error": st.last_error if st else "no status answer",
                 "rates_hz": {k: round(v, 1) for k, v in st.rates_hz.items()} if st else {},
                 "summary": str(st.detail.get("summary", "")) if st else "",  # e.g. a telemetry source and its rate
+                "rates_off": rates_off(st.detail) if st else [],
                 "detail": st.detail if st else {},
             }
         )
@@ -412,7 +413,22 @@ def cmd_status(args: argparse.Namespace) -> int:
         )
         if r["summary"]:
             print(f"{'':<12} {r['summary']}")
+        for line in r["rates_off"]:
+            print(f"{'':<12} RATE OFF {line}")
     return 0
+
+
+def rates_off(detail: dict[str, Any]) -> list[str]:
+    """A status's published keys whose measured rate is off the registry's (runtime.topic_rates
+    judged it), one line each: the key, the measured and the declared rate."""
+    rates = detail.get("rates")
+    if not isinstance(rates, dict):
+        return []  # a service from before the status carried the rates
+    return [
+        f"{key}: {entry.get('measured_hz', 0.0):g} Hz measured, {entry.get('declared_hz', 0.0):g} Hz in the registry"
+        for key, entry in sorted(rates.items())
+        if isinstance(entry, dict) and entry.get("off") is True
+    ]
 
 
 def cmd_params(args: argparse.Namespace) -> int:

@@ -87,6 +87,23 @@ def test_two_services_exchange_typed_messages_status_and_params(rig: Rig) -> Non
             lambda: (s := status_of(bus, "listener")) is not None and s.detail["last_throttle"] == 0.75, 10.0
         )
 
+        # Status puts the registry's rate next to the measured one, per key: 100 Hz on the 90 Hz
+        # controls key is within the tolerance; at 40 Hz `drivesim status` shows it as off.
+        def talker_rate() -> dict:
+            st = status_of(bus, "talker")
+            return st.detail["rates"]["input/controls"] if st else {}
+
+        assert wait_until(lambda: talker_rate().get("off") is False, 15.0), talker_rate()
+        assert talker_rate()["declared_hz"] == 90.0 and 80.0 < talker_rate()["measured_hz"] < 120.0
+        r = bus.query("control", ControlRequest(op="params.set", args={"rate_hz": 40.0}), service="talker")
+        assert r.replies[0][1].ok
+        assert wait_until(lambda: talker_rate().get("off") is True, 15.0), talker_rate()
+        shown = rig.run_cli("status", "--timeout", "1")
+        assert "RATE OFF input/controls:" in shown.stdout and "90 Hz in the registry" in shown.stdout, shown.stdout
+        rows = json.loads(rig.run_cli("status", "--timeout", "1", "--json").stdout)
+        (talker,) = [row for row in rows if row["service"] == "talker"]
+        assert [line.split(":")[0] for line in talker["rates_off"]] == ["input/controls"]
+
 
 def _status_names(rig: Rig) -> set[str]:
     out = rig.run_cli("status", "--json", "--timeout", "1")
