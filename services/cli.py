@@ -3,6 +3,7 @@
     drivesim up [--profile NAME]          start the router and every service of a profile
     drivesim run SERVICE [--connect EP]    run one service (e.g. on the platform's box)
     drivesim status                        list live services and their status
+    drivesim graph [--profile NAME]        who publishes and reads each key, on which host
     drivesim params get|set SERVICE ...    read or change a service's parameters
     drivesim config show                   print the effective rig configuration
     drivesim schemas                       print the message JSON Schemas
@@ -195,6 +196,13 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--host", default="local", help="start only this host's part of the profile (default: local)")
     rig_options(p)
 
+    p = sub.add_parser("graph", help="the dataflow of a profile: who publishes and reads each key, on which host")
+    p.add_argument(
+        "--profile", help="profile name in deploy/profiles or a profile file (default: the rig's, 'embedded')"
+    )
+    p.add_argument("--json", action="store_true", help="print JSON")
+    rig_options(p)
+
     p = sub.add_parser("run", help="run one service in this process")
     p.add_argument("service", nargs="?", help="service name (see 'drivesim run --list') or module:Class")
     p.add_argument("--list", action="store_true", help="list the registered services and exit")
@@ -326,6 +334,20 @@ def cmd_up(args: argparse.Namespace) -> int:
     profile = load_deploy_profile(args.profile or cfg.profile)
     check_service_tables(cfg, also=[p.service for p in profile.processes])
     return Launcher(profile, cfg, args.config, host=args.host).run()
+
+
+def cmd_graph(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from drivesim.services.dataflow import dataflow, render
+    from drivesim.services.deploy_profiles import load_deploy_profile
+
+    profile = load_deploy_profile(args.profile or load_config(args).profile)
+    if args.json:
+        print(json.dumps([{**asdict(f), "unpublished": f.unpublished} for f in dataflow(profile)], indent=2))
+    else:
+        print(render(profile))
+    return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -547,6 +569,7 @@ COMMANDS = {
     "run": cmd_run,
     "router": cmd_router,
     "status": cmd_status,
+    "graph": cmd_graph,
     "params": cmd_params,
     "config": cmd_config,
     "schemas": cmd_schemas,
