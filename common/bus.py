@@ -621,13 +621,15 @@ class Bus:
         topic_name: str,
         request: Message | None = None,
         timeout_s: float = 2.0,
+        parameters: str = "",
         **values: str,
     ) -> QueryResult[Any]:
-        """Ask every matching queryable; unset placeholders ask every instance."""
+        """Ask every matching queryable; unset placeholders ask every instance. ``parameters``:
+        the selector's parameters (``status`` takes ``params`` for the parameters too)."""
         t = topic(topic_name)
         if t.kind is not Kind.QUERY or t.msg_type is None:
             raise ValueError(f"topic {topic_name} is not a query topic")
-        selector = t.pattern(self.rig, **values)
+        selector = t.pattern(self.rig, **values) + (f"?{parameters}" if parameters else "")
         payload = encode(request) if request is not None else None
         result: QueryResult[Any] = QueryResult()
         for reply in self.session.get(selector, payload=payload, timeout=timeout_s):

@@ -370,10 +370,13 @@ class ServiceShell:
 
     # -- queryables (Zenoh threads) -------------------------------------
 
-    def _on_status(self, _request: Message | None, _params: str) -> Status:
-        return self.status()
+    def _on_status(self, _request: Message | None, parameters: str) -> Status:
+        # ``status?params`` also carries the parameters: read-only, so anyone may ask (the
+        # recorder takes them for each file; ``params.get`` is a control op, refused to it on a
+        # secured rig).
+        return self.status(with_params="params" in (p.split("=", 1)[0] for p in parameters.split(";")))
 
-    def status(self) -> Status:
+    def status(self, with_params: bool = False) -> Status:
         now = self.clock.now_ns()
         rates = {f"in:{n}": s.rate.rate_hz(now) for n, s in self._subs.items()}
         rates.update({f"out:{n}": p.rate.rate_hz(now) for n, p in self._pubs.items()})
@@ -402,7 +405,11 @@ class ServiceShell:
             rates_hz=rates,
             counters=counters,
             last_error=self.core.last_error or self.last_error,
-            detail={**self.core.status_detail(), "rates": self._topic_rates(now)},
+            detail={
+                **self.core.status_detail(),
+                "rates": self._topic_rates(now),
+                **({"params": self.core.params.as_dict()} if with_params else {}),
+            },
         )
 
     def _topic_rates(self, now_ns: int) -> dict[str, dict[str, Any]]:

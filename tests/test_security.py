@@ -344,3 +344,65 @@ def test_zenoh_tls_enforces_what_each_certificate_may_do(made: Path, tmp_path: P
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_on_a_secured_rig_the_recorder_still_records_the_services_parameters(made: Path, tmp_path: Path) -> None:
+    """A secured rig on loopback TLS (router with the generated ACL, physics and the recorder as
+    their own identities): the recorder may not ask ``control`` (params.get), so it takes each
+    service's parameters from ``status?params``, which everyone may ask. Before, its files on a
+    secured rig had no parameters at all."""
+    import subprocess
+    import sys
+
+    from drivesim.common.bus import Bus
+    from drivesim.common.config import load_rig
+    from drivesim.common.messages import ControlRequest
+    from drivesim.common.recording import open_recording
+    from drivesim.common.runtime import wait_until
+    from tests.conftest import child_env
+
+    _endpoint, router = _router(made, tmp_path)
+    rig = tmp_path / f"rig-{made.name}.toml"
+    out = tmp_path / "runs"
+    procs = [router]
+    try:
+        for args in (("physics", "--set", "rate_hz=250"), ("recorder", "--set", f"output_dir={out}")):
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "drivesim.services.cli", "run", *args, "--config", str(rig)], env=child_env()
+            ))  # fmt: skip
+        cfg = load_rig(rig)
+        with Bus.open(cfg, "client", identity="operator") as bus:
+
+            def recording() -> bool:
+                res = bus.query("status", service="recorder", instance="main", timeout_s=1.0).replies
+                return bool(res) and bool(res[0][1].detail.get("recording"))
+
+            physics_up = lambda: bool(bus.query("status", service="physics", instance="main", timeout_s=1.0).replies)  # noqa: E731
+            assert wait_until(physics_up, 30.0) and wait_until(recording, 30.0)
+            asked = bus.query("status", parameters="params", service="physics", instance="main").replies[0][1]
+            plain = bus.query("status", service="physics", instance="main").replies[0][1]
+            assert asked.detail["params"]["rate_hz"] == 250.0 and "params" not in plain.detail  # only when asked
+            res = bus.query("control", ControlRequest(op="split", origin="test"), service="recorder", instance="main")
+            assert res.replies and res.replies[0][1].ok, res  # a new file, with physics surely up at its start
+
+            def contexts() -> int:
+                res = bus.query("status", service="recorder", instance="main", timeout_s=1.0).replies
+                return int(res[0][1].counters.get("file_contexts_written", 0)) if res else 0
+
+            assert wait_until(lambda: contexts() >= 2, 10.0), "the new file's context never came"
+            stop = bus.query("control", ControlRequest(op="stop", origin="test"), service="recorder", instance="main")
+            assert stop.replies and stop.replies[0][1].ok, stop
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(10)
+    files = sorted(out.rglob("*.mcap"))
+    with open_recording(files[-1]) as reader:
+        params = reader.metadata.get("drivesim.params", {})
+        assert params, (files, reader.metadata.keys())
+        attached = [a.name for a in reader.attachments()]
+    assert json.loads(params["physics/main"])["rate_hz"] == 250.0, params.keys()
+    assert any(name.startswith("track-main-") for name in attached), attached  # the track physics drives

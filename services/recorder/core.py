@@ -361,6 +361,7 @@ class RecorderCore:
             self.file.add_metadata("drivesim.params", ctx.params)
             for name, data in ctx.attachments:
                 self.file.add_attachment(name, data, _media_type(name))
+            self.counters.add("file_contexts_written")  # this file has the live services' parameters
         except OSError as exc:
             self._fault(exc)
 

@@ -40,7 +40,7 @@ import zenoh
 from drivesim.common.bus import Bus
 from drivesim.common.clock import SystemClock
 from drivesim.common.config import ConfigError, Params, param
-from drivesim.common.messages import ControlRequest, Message, RecorderEvent
+from drivesim.common.messages import Message, RecorderEvent
 from drivesim.common.runtime import ControlError, Core, Inbox, Output
 from drivesim.services.recorder.core import Command, Context, External, Item, RecorderCore, Sample
 from drivesim.services.recorder.mcapfile import PART_SUFFIX
@@ -361,16 +361,15 @@ class RecorderService(Core):
             for service, instance in bus.alive(timeout_s=self.p.context_timeout_s):
                 if (service, instance) == (self.service, self.instance) or service == "router":
                     continue  # asking ourselves would wait on our own loop
+                # Through status (anyone may ask it), not the params.get control op, which a
+                # secured rig grants only to the experiment, the operator and the viewer.
                 res = bus.query(
-                    "control",
-                    ControlRequest(op="params.get", origin="recorder"),
-                    timeout_s=self.p.context_timeout_s,
-                    service=service,
+                    "status", timeout_s=self.p.context_timeout_s, parameters="params", service=service,
                     instance=instance,
-                )
+                )  # fmt: skip
                 for _key, reply in res.replies:
-                    if reply.ok:
-                        params[f"{service}/{instance}"] = reply.result
+                    if isinstance(reply.detail.get("params"), dict):
+                        params[f"{service}/{instance}"] = reply.detail["params"]
                 if service == "physics":
                     track = _track_file(str(params.get(f"{service}/{instance}", {}).get("track", "")))
                     if track is not None:
