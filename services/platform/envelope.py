@@ -109,6 +109,7 @@ _Summary = tuple[float, float, float, float, float]  # braking path: (max |x|, m
 _Frame = tuple[float, float, float, _Summary]  # (d2, d1, x, path summary)
 LAG_REPORT_RAD = math.radians(0.5)  # the lag report counts frames off the target by more than this
 _SECANT = 3  # regula-falsi steps when closing in on a target
+_SURE = 1.0 + 1e-9  # margin of the braking law's sure-term test, far above float rounding (_brake)
 
 
 class EnvelopeConfigError(ValueError):
@@ -389,6 +390,8 @@ class MotionLimiter:
         "_d2",
         "_hi",
         "_j",
+        "_j2",
+        "_jh",
         "_kmax",
         "_lo",
         "_motor_step",
@@ -421,6 +424,8 @@ class MotionLimiter:
         self._a = math.radians(limits.accel_max_deg_s2) * dt * dt
         self._j = math.radians(limits.jerk_max_deg_s3) * dt * dt * dt
         self._small = min(self._a, self._j)
+        self._j2 = 2.0 * self._j  # for the braking law's sure-term test (_brake)
+        self._jh = 0.5 * self._j
         gains = (geometry.pitch_gain, geometry.roll_gain, geometry.yaw_gain)
         self._vcap = tuple(min(rate_step, motor_step / g) for g in gains)
         self._lo = (region.pitch_min, -region.roll_max, -region.yaw_max)
@@ -515,8 +520,15 @@ class MotionLimiter:
         ``sign·d1 ≥ 0`` (``f(q) = q(k+1) − j·k(k+1)/2 ≤ sign·d1`` with ``k = ⌈q/j⌉ − 1``, solved
         exactly), limited to one jerk step from ``d2`` and to the acceleration limit.
 
-        :meth:`_path` and :meth:`_rest_offset` inline this very expression (speed); a test checks
-        they agree bit for bit.
+        :meth:`_path` and :meth:`_rest_offset` inline this law (speed) with the same floats; tests
+        check they agree bit for bit. They take the jerk and acceleration terms
+        ``v = max(u2 - j, -a)`` first and compute the release term ``q`` (a square root) only
+        where it may be the largest: for *any* integer ``k ≥ 0``, ``q = u1/(k+1) + j·k/2 ≥
+        √(2·u1·j) − j/2`` (AM–GM on ``m = k + 1``), so ``v > 0``, or ``2·u1·j > (j/2 − v)²·_SURE``,
+        means ``q > −v`` by a margin (1e-9 relative) far above the few roundings on either side:
+        ``−q < v`` as computed, and B's step is ``v`` whatever ``q`` is. Where ``q`` is computed,
+        the largest of the three is taken as here; a tie of ``−q`` with ``v`` is the same float
+        (both zero would need ``u1 = 0`` and ``u2 = j``: a terminal state).
         """
         j = self._j
         small = self._small
@@ -546,34 +558,50 @@ class MotionLimiter:
         bounds narrowed to the hull of the current braking path and the target), any ``|d1|``
         above its cap, ``|d2|`` above the acceleration limit, or no exact rest within ``_kmax``
         frames.
+
+        The same floats as iterating :meth:`_brake` frame by frame, with the terminal rule's two
+        frames taken at once: from a terminal state B gives ``d2 = -d1``, so ``d1`` becomes
+        exactly ``+0.0`` and ``x`` moves by ``+0.0`` (no new extreme, nothing outside); the next
+        frame is rest if ``d1`` was already zero, else B's terminal rule again (``d2 = -0.0``,
+        the same ``x``) and rest the frame after. Rest within the horizon is then known without
+        stepping those frames. A B step that is not terminal never lands on exact rest (with
+        ``d1`` zero it is not terminal only if ``|d2| > j``, and the new ``d2`` is then
+        ``±(|d2| − j) ≠ 0``), so rest is checked once, before the loop.
         """
         lo, hi, vcap, a = self._blo[axis], self._bhi[axis], self._vcap[axis], self._a
         if not (lo <= x <= hi and -vcap <= d1 <= vcap and -a <= d2 <= a):
             return None
-        j, small, sqrt, floor = self._j, self._small, math.sqrt, math.floor
         mn = mx = x
         peak = d1 if d1 >= 0.0 else -d1
-        for _ in range(self._kmax):
-            if d1 == 0.0 and d2 == 0.0:
-                return (mx if mx >= -mn else -mn), peak, x, mn, mx
-            # d2 = self._brake(d1, d2), inlined:
+        if d1 == 0.0 and d2 == 0.0:
+            return (mx if mx >= -mn else -mn), peak, x, mn, mx
+        j, small, sqrt, floor, kmax = self._j, self._small, math.sqrt, math.floor, self._kmax
+        j2, jh = self._j2, self._jh
+        for frame in range(kmax):
             if -small <= d1 <= small and -j <= d1 + d2 <= j:
-                d2 = -d1
+                # Terminal: at rest after frame + 1 (d1 already zero) or frame + 2 steps of B,
+                # which must lie within the horizon as when stepped one by one.
+                if frame + (1 if d1 == 0.0 else 2) < kmax:
+                    return (mx if mx >= -mn else -mn), peak, x + 0.0, mn, mx
+                return None
+            # d2 = self._brake(d1, d2), inlined (its non-terminal part):
+            if d1 > 0.0 or (d1 == 0.0 and d2 > 0.0):
+                u1, u2, sign = d1, d2, 1.0
             else:
-                if d1 > 0.0 or (d1 == 0.0 and d2 > 0.0):
-                    u1, u2, sign = d1, d2, 1.0
-                else:
-                    u1, u2, sign = -d1, -d2, -1.0
+                u1, u2, sign = -d1, -d2, -1.0
+            # B's max(-q, u2 - j, -a) (q the release term), its jerk and acceleration terms
+            # first: q, a square root, only where it may be the largest (_brake: why it is exact).
+            u = u2 - j
+            if -a > u:
+                u = -a
+            if u <= 0.0 and u1 * j2 <= (jh - u) * (jh - u) * _SURE:
                 k = floor((sqrt(1.0 + 8.0 * u1 / j) - 1.0) * 0.5)
-                u = u1 / (k + 1) + j * k * 0.5
-                u = -u  # max(-u, u2 - j, -a), written out as in _brake
-                if u2 - j > u:
-                    u = u2 - j
-                if -a > u:
-                    u = -a
-                if u > u2 + j:
-                    u = u2 + j
-                d2 = sign * u
+                w = -(u1 / (k + 1) + j * k * 0.5)
+                if w > u:
+                    u = w
+            if u > u2 + j:
+                u = u2 + j
+            d2 = sign * u
             d1 = d1 + d2
             x = x + d1
             if not (lo <= x <= hi and -vcap <= d1 <= vcap):
@@ -587,29 +615,35 @@ class MotionLimiter:
         return None
 
     def _rest_offset(self, y: float, y1: float, y2: float) -> float:
-        """Where braking with B from relative state (y, y1, y2) comes to rest (y at y1 = y2 = 0)."""
+        """Where braking with B from relative state (y, y1, y2) comes to rest (y at y1 = y2 = 0).
+
+        Iterates B as :meth:`_path` does (the terminal rule's frames at once: each moves ``y`` by
+        ``+0.0``); past the horizon, where the last frame left it."""
+        if y1 == 0.0 and y2 == 0.0:
+            return y
         j, small, a, sqrt, floor = self._j, self._small, self._a, math.sqrt, math.floor
+        j2, jh = self._j2, self._jh
         for _ in range(self._kmax):
-            if y1 == 0.0 and y2 == 0.0:
-                break
-            # y2 = self._brake(y1, y2), inlined:
             if -small <= y1 <= small and -j <= y1 + y2 <= j:
-                y2 = -y1
+                return y + 0.0  # terminal: y1 becomes exactly +0.0, rest within two frames
+            # y2 = self._brake(y1, y2), inlined (its non-terminal part):
+            if y1 > 0.0 or (y1 == 0.0 and y2 > 0.0):
+                u1, u2, sign = y1, y2, 1.0
             else:
-                if y1 > 0.0 or (y1 == 0.0 and y2 > 0.0):
-                    u1, u2, sign = y1, y2, 1.0
-                else:
-                    u1, u2, sign = -y1, -y2, -1.0
+                u1, u2, sign = -y1, -y2, -1.0
+            # B's max(-q, u2 - j, -a) (q the release term), its jerk and acceleration terms
+            # first: q, a square root, only where it may be the largest (_brake: why it is exact).
+            u = u2 - j
+            if -a > u:
+                u = -a
+            if u <= 0.0 and u1 * j2 <= (jh - u) * (jh - u) * _SURE:
                 k = floor((sqrt(1.0 + 8.0 * u1 / j) - 1.0) * 0.5)
-                u = u1 / (k + 1) + j * k * 0.5
-                u = -u  # max(-u, u2 - j, -a), written out as in _brake
-                if u2 - j > u:
-                    u = u2 - j
-                if -a > u:
-                    u = -a
-                if u > u2 + j:
-                    u = u2 + j
-                y2 = sign * u
+                w = -(u1 / (k + 1) + j * k * 0.5)
+                if w > u:
+                    u = w
+            if u > u2 + j:
+                u = u2 + j
+            y2 = sign * u
             y1 = y1 + y2
             y = y + y1
         return y
@@ -640,15 +674,13 @@ class MotionLimiter:
         hi = brake(d1 - vcap, d2)
         lo = brake(d1 + vcap, d2)
         base = x + d1 - t
+        rest = self._rest_offset  # where braking after a candidate nd2 ends, relative to the target
 
-        def offset(nd2: float) -> float:
-            return self._rest_offset(base + nd2, d1 + nd2 - vt, nd2)
-
-        f_hi = offset(hi)
+        f_hi = rest(base + hi, d1 + hi - vt, hi)
         if f_hi <= 0.0:
             best = hi
         else:
-            f_lo = offset(lo)
+            f_lo = rest(base + lo, d1 + lo - vt, lo)
             if f_lo >= 0.0:
                 best = lo
             else:
@@ -671,7 +703,7 @@ class MotionLimiter:
                     mid = lo + (hi - lo) * (-f_lo) / (f_hi - f_lo)
                     if not lo < mid < hi:
                         break
-                    f_mid = offset(mid)
+                    f_mid = rest(base + mid, d1 + mid - vt, mid)
                     if f_mid > 0.0:
                         hi, f_hi = mid, f_mid
                         if side > 0:
