@@ -232,11 +232,15 @@ class PlantLink(SerialLink):
 
     def _advance(self) -> None:
         now = self.manual_clock.now_ns()
+        if now == self._last_ns:
+            return  # no time has passed: a move of at most 0 counts leaves every position as it is
         step = self.speed * (now - self._last_ns) / NS_PER_S
         self._last_ns = now
+        positions, targets = self.positions, self.targets
         for c in self.channels:
-            error = self.targets[c] - self.positions[c]
-            self.positions[c] += max(-step, min(step, error))
+            error = targets[c] - positions[c]
+            # max(-step, min(step, error)), written out (the plant runs at every platform tick)
+            positions[c] += step if error >= step else (-step if error <= -step else error)
 
     def write(self, data: bytes) -> bool:
         self._advance()
