@@ -762,9 +762,9 @@ class MotionLimiter:
             b = self._brake(d1[axis], self._d2[axis])
             brakes.append(b)
             # Braking needs no check: its path is the tail of the current one (module docstring).
-            fallback = (b, d1[axis] + b, x[axis] + (d1[axis] + b), self._summary(axis))
             if goal[axis] == self._stop[axis] and vt[axis] == 0.0:
-                chosen.append(fallback)  # holding where braking ends: brake (exact controlled stop)
+                # Holding where braking ends: brake (exact controlled stop).
+                chosen.append((b, d1[axis] + b, x[axis] + (d1[axis] + b), self._summary(axis)))
                 continue
             nd2, nd1, nx = self._propose(axis, goal[axis], vt[axis], vt[axis] - vt_prev[axis])
             summary = self._path(axis, nx, nd1, nd2)
@@ -776,7 +776,7 @@ class MotionLimiter:
             if summary is not None:
                 chosen.append((nd2, nd1, nx, summary))
                 continue
-            best = fallback
+            best = (b, d1[axis] + b, x[axis] + (d1[axis] + b), self._summary(axis))  # braking: λ = 0
             lo, hi = 0.0, 1.0
             for _ in range(_BISECT):
                 mid = 0.5 * (lo + hi)

@@ -3,9 +3,11 @@
     python -m tests.replay.speed [--minutes 3] [--skip-replay]
 
 Records the reference scenario (scripted input → physics → cueing → platform on the ideal
-plant, tests/replay/stack.py) closed-loop for ``--minutes`` of simulated time, then replays each
-service alone against that recording, and prints each run's speed-up over real time. Run it
-niced on a shared machine; the per-CPU-second figure is the steadier of the two.
+plant, tests/replay/stack.py) closed-loop for ``--minutes`` of simulated time (any length: the
+scripted driver laps the track; 27 minutes is the study session), then replays each service
+alone against that recording, and prints each run's speed-up over real time with the machine's
+load average at its start and end. Run it niced on a shared machine; the per-CPU-second figure is
+the steadier of the two, and both are worth comparing only within one run of this tool.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import functools
 import logging
+import os
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -35,6 +38,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     args = ap.parse_args(argv)
     logging.getLogger("drivesim").setLevel(logging.ERROR)  # the plant's port warning, once per build
     sim_s = 60.0 * args.minutes
+    load_before = os.getloadavg()[0]
     rows: list[dict[str, Any]] = []
     records, wall, cpu = timed(lambda: stack.record_session(duration_s=sim_s))
     rows.append({"run": "closed loop (input, physics, cueing, platform)", "wall_s": wall, "cpu_s": cpu})
@@ -44,7 +48,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         for service in SERVICES:
             _, wall, cpu = timed(functools.partial(service.run, recording, None))
             rows.append({"run": f"replay of {service.name}", "wall_s": wall, "cpu_s": cpu})
-    print(f"\n{sim_s / 60:g} simulated minutes, {len(records)} messages")
+    print(
+        f"\n{sim_s / 60:g} simulated minutes, {len(records)} messages; "
+        f"load average {load_before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
+    )
     print("| run | wall s | CPU s | × real time | × real time per CPU second |")
     print("|---|---|---|---|---|")
     for r in rows:
