@@ -57,6 +57,33 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS  # fields 14 and 15 of proc(5)
 
 
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """utime + stime so far per thread name (``comm``: Zenoh's runtime names its threads; Python's
+    show as the program's name, the main thread as ``main``), summed over the threads of that name, s."""
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                head, tail = f.read().rsplit(")", 1)
+        except OSError:
+            continue  # ended meanwhile
+        name = "main" if tid == str(pid) else head.split("(", 1)[1].rstrip("0123456789-")  # rx-0, rx-1: "rx"
+        fields = tail.split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+    return out
+
+
+def _thread_count(pid: int) -> int:
+    try:
+        return len(os.listdir(f"/proc/{pid}/task"))
+    except OSError:
+        return 0
+
+
 def children(pid: int) -> list[int]:
     found = []
     for entry in os.listdir("/proc"):
@@ -91,6 +118,12 @@ class Proc:
     cpu_end_s: float = 0.0
     events: int = -1  # messages handled + own steps in the window (-1: not known)
     detail: dict[str, int] = field(default_factory=dict)
+    threads_start_s: dict[str, float] = field(default_factory=dict)
+    threads_s: dict[str, float] = field(default_factory=dict)  # CPU in the window per thread name
+    thread_count: int = 0  # threads at the window's end
+
+    def thread_percent(self, window_s: float) -> dict[str, float]:
+        return {k: 100.0 * v / window_s for k, v in sorted(self.threads_s.items(), key=lambda kv: -kv[1])}
 
     def percent(self, window_s: float) -> float:
         return 100.0 * (self.cpu_end_s - self.cpu_start_s) / window_s
@@ -194,11 +227,15 @@ def rig_run(
             before = statuses(bus)
             for p in procs:
                 p.cpu_start_s = cpu_s(p.pid)
+                p.threads_start_s = thread_cpu_s(p.pid)
             t0 = time.monotonic()
             spies = _start_py_spy(procs, seconds, py_spy) if py_spy else []
             _wait_with_progress("rig", seconds)
             for p in procs:
                 p.cpu_end_s = cpu_s(p.pid)
+                end_threads = thread_cpu_s(p.pid)
+                p.threads_s = {k: v - p.threads_start_s.get(k, 0.0) for k, v in end_threads.items()}
+                p.thread_count = _thread_count(p.pid)
             window = time.monotonic() - t0
             after = statuses(bus)
             for spy in spies:
@@ -242,8 +279,8 @@ def _start_py_spy(procs: list[Proc], seconds: float, out: Path) -> list[subproce
                 [
                     str(spy),
                     "record",
-                    "--native",
-                    "--nonblocking",
+                    "--nonblocking",  # (--native would need it to stop the process: refused with this)
+                    "--threads",
                     "-r",
                     "200",
                     "-d",
@@ -300,10 +337,14 @@ def floor_run(n_procs: int, rate: float, seconds: float) -> Run:
         procs = [Proc(name, p.pid) for name, p in started]
         for p in procs:
             p.cpu_start_s = cpu_s(p.pid)
+            p.threads_start_s = thread_cpu_s(p.pid)
         t0 = time.monotonic()
         _wait_with_progress("floor", seconds)
         for p in procs:
             p.cpu_end_s = cpu_s(p.pid)
+            end_threads = thread_cpu_s(p.pid)
+            p.threads_s = {k: v - p.threads_start_s.get(k, 0.0) for k, v in end_threads.items()}
+            p.thread_count = _thread_count(p.pid)
         window = time.monotonic() - t0
         # Each link handles about rate × window messages; the sink one per link per period.
         per_link = round(rate * window)
@@ -366,6 +407,15 @@ def report(rig: Run, floor: Run, end: dict[str, Any]) -> dict[str, Any]:
         ["process", "% of one core", "messages handled", "µs CPU per message"],
         floor_rows,
     )
+    # Where in each process: its threads by name (Python's own under the program's name).
+    thread_rows = [
+        [f"{r.what.split(' ')[0]}: {p.name}", ", ".join(f"{k} {v:.1f}" for k, v in p.thread_percent(r.window_s).items()
+                                                      if v >= 0.05)]
+        for r in (rig, floor)
+        for p in r.procs
+        if p.threads_s and p.name != "launcher"
+    ]  # fmt: skip
+    print_table("CPU per thread (% of one core)", ["process", "threads"], thread_rows)
     ratio = rig.total() / floor.total() if floor.total() > 0 else float("nan")
     print(
         f"\nwhole rig {rig.total():.1f} % / floor {floor.total():.1f} % = **{ratio:.2f}×** "
@@ -403,7 +453,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--py-spy",
         metavar="DIR",
         type=Path,
-        help="sample each service with py-spy (--native) over the window, raw stacks into DIR "
+        help="sample each service with py-spy (Python stacks, per thread) over the window, raw stacks into DIR "
         "(distorts the CPU figures a little; profile and measure in separate runs)",
     )
     opts = parser.parse_args(argv)

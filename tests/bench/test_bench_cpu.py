@@ -20,12 +20,21 @@ def test_a_short_run_measures_the_rig_and_the_floor_consistently(tmp_path: Path)
     rig, floor = result["rig"], result["floor"]
     names = {p["name"] for p in rig["processes"]}
     assert {"router", "physics/main", "input/main", "cueing/study", "platform/main", "recorder/main"} <= names
+    tick = 1 / os.sysconf("SC_CLK_TCK")
     for run in (rig, floor):
         assert 2.5 <= run["window_s"] <= 30
         for p in run["processes"]:
             cpu = p["cpu_end_s"] - p["cpu_start_s"]
             assert 0 <= p["percent_of_one_core"] <= 100 * cores, p
             assert p["percent_of_one_core"] == pytest.approx(100 * cpu / run["window_s"])
+            # Its threads' CPU is part of it (each read in clock ticks, a moment apart from the
+            # process's; a thread that ended in the window, such as a Zenoh blocking-pool thread,
+            # is in the process's figure only).
+            assert p["threads_s"] and p["thread_count"] > 0
+            assert sum(p["threads_s"].values()) <= cpu + 3 * tick, p
+        # ... and, summed over the run, nearly all of it.
+        threads = sum(sum(p["threads_s"].values()) for p in run["processes"])
+        assert threads >= 0.85 * sum(p["cpu_end_s"] - p["cpu_start_s"] for p in run["processes"])
         counted = [p["percent_of_one_core"] for p in run["processes"] if p["counted_in_total"]]
         assert run["total_percent_of_one_core"] == pytest.approx(sum(counted))
     # The seat was active while measured: the platform wrote frames and took commands.
