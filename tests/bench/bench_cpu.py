@@ -44,6 +44,7 @@ from tests.support.arming import arm_until_active
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 NOT_COUNTED = ("emulator", "launcher")  # hardware stand-in and tooling: shown, not in the total
 FLOOR_BYTES = 500
+BREAKDOWN = Path(__file__).with_name("cpu_breakdown")  # its sitecustomize times the services' functions
 
 
 def log(msg: str) -> None:
@@ -178,7 +179,7 @@ def statuses(bus: Bus) -> dict[str, Any]:
 
 
 def rig_run(
-    profile: str, rate: float, seconds: float, work: Path, py_spy: Path | None = None
+    profile: str, rate: float, seconds: float, work: Path, py_spy: Path | None = None, breakdown: Path | None = None
 ) -> tuple[Run, dict[str, Any]]:
     rig = f"cpu{uuid.uuid4().hex[:8]}"
     router = f"tcp/127.0.0.1:{free_port()}"
@@ -195,6 +196,10 @@ def rig_run(
         f'[services.recorder]\noutput_dir = "{work / "runs"}"\n'
     )
     env = child_env(DRIVESIM_LOG="WARNING", XDG_RUNTIME_DIR=str(run_dir))
+    if breakdown is not None:  # the services time their functions and write what they spent at exit
+        breakdown.mkdir(parents=True, exist_ok=True)
+        env["PYTHONPATH"] = os.pathsep.join([str(BREAKDOWN), env["PYTHONPATH"]])
+        env["DRIVESIM_CPU_BREAKDOWN"] = str(breakdown)
     cmd = [
         sys.executable,
         "-m",
@@ -456,12 +461,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="sample each service with py-spy (Python stacks, per thread) over the window, raw stacks into DIR "
         "(distorts the CPU figures a little; profile and measure in separate runs)",
     )
+    parser.add_argument(
+        "--breakdown",
+        metavar="DIR",
+        type=Path,
+        help="each service times its main functions (thread CPU per call, tests/bench/cpu_breakdown) and "
+        "writes a table per process into DIR when it stops (distorts the CPU figures a little)",
+    )
     opts = parser.parse_args(argv)
     if opts.seconds <= 0 or opts.rate <= 0:
         parser.error("--seconds and --rate must be positive")
     print(f"# CPU benchmark on {machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory(prefix="drivesim-cpu-") as tmp:
-        rig, end = rig_run(opts.profile, opts.rate, opts.seconds, Path(tmp), opts.py_spy)
+        rig, end = rig_run(opts.profile, opts.rate, opts.seconds, Path(tmp), opts.py_spy, opts.breakdown)
     services = [p for p in rig.procs if p.name not in ("router", "launcher") and not p.name.startswith("emulator/")]
     floor = floor_run(opts.floor_processes or len(services), opts.rate, opts.seconds)
     result = report(rig, floor, end)
