@@ -44,6 +44,7 @@ from tests.support.arming import arm_until_active
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 NOT_COUNTED = ("emulator", "launcher")  # hardware stand-in and tooling: shown, not in the total
 FLOOR_BYTES = 500
+BREAKDOWN = Path(__file__).with_name("cpu_breakdown")  # its sitecustomize times the services' functions
 
 
 def log(msg: str) -> None:
@@ -55,6 +56,33 @@ def cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS  # fields 14 and 15 of proc(5)
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """utime + stime so far per thread name (``comm``: Zenoh's runtime names its threads; Python's
+    show as the program's name, the main thread as ``main``), summed over the threads of that name, s."""
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                head, tail = f.read().rsplit(")", 1)
+        except OSError:
+            continue  # ended meanwhile
+        name = "main" if tid == str(pid) else head.split("(", 1)[1].rstrip("0123456789-")  # rx-0, rx-1: "rx"
+        fields = tail.split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+    return out
+
+
+def _thread_count(pid: int) -> int:
+    try:
+        return len(os.listdir(f"/proc/{pid}/task"))
+    except OSError:
+        return 0
 
 
 def children(pid: int) -> list[int]:
@@ -91,6 +119,12 @@ class Proc:
     cpu_end_s: float = 0.0
     events: int = -1  # messages handled + own steps in the window (-1: not known)
     detail: dict[str, int] = field(default_factory=dict)
+    threads_start_s: dict[str, float] = field(default_factory=dict)
+    threads_s: dict[str, float] = field(default_factory=dict)  # CPU in the window per thread name
+    thread_count: int = 0  # threads at the window's end
+
+    def thread_percent(self, window_s: float) -> dict[str, float]:
+        return {k: 100.0 * v / window_s for k, v in sorted(self.threads_s.items(), key=lambda kv: -kv[1])}
 
     def percent(self, window_s: float) -> float:
         return 100.0 * (self.cpu_end_s - self.cpu_start_s) / window_s
@@ -145,7 +179,7 @@ def statuses(bus: Bus) -> dict[str, Any]:
 
 
 def rig_run(
-    profile: str, rate: float, seconds: float, work: Path, py_spy: Path | None = None
+    profile: str, rate: float, seconds: float, work: Path, py_spy: Path | None = None, breakdown: Path | None = None
 ) -> tuple[Run, dict[str, Any]]:
     rig = f"cpu{uuid.uuid4().hex[:8]}"
     router = f"tcp/127.0.0.1:{free_port()}"
@@ -162,6 +196,10 @@ def rig_run(
         f'[services.recorder]\noutput_dir = "{work / "runs"}"\n'
     )
     env = child_env(DRIVESIM_LOG="WARNING", XDG_RUNTIME_DIR=str(run_dir))
+    if breakdown is not None:  # the services time their functions and write what they spent at exit
+        breakdown.mkdir(parents=True, exist_ok=True)
+        env["PYTHONPATH"] = os.pathsep.join([str(BREAKDOWN), env["PYTHONPATH"]])
+        env["DRIVESIM_CPU_BREAKDOWN"] = str(breakdown)
     cmd = [
         sys.executable,
         "-m",
@@ -194,11 +232,15 @@ def rig_run(
             before = statuses(bus)
             for p in procs:
                 p.cpu_start_s = cpu_s(p.pid)
+                p.threads_start_s = thread_cpu_s(p.pid)
             t0 = time.monotonic()
             spies = _start_py_spy(procs, seconds, py_spy) if py_spy else []
             _wait_with_progress("rig", seconds)
             for p in procs:
                 p.cpu_end_s = cpu_s(p.pid)
+                end_threads = thread_cpu_s(p.pid)
+                p.threads_s = {k: v - p.threads_start_s.get(k, 0.0) for k, v in end_threads.items()}
+                p.thread_count = _thread_count(p.pid)
             window = time.monotonic() - t0
             after = statuses(bus)
             for spy in spies:
@@ -242,8 +284,8 @@ def _start_py_spy(procs: list[Proc], seconds: float, out: Path) -> list[subproce
                 [
                     str(spy),
                     "record",
-                    "--native",
-                    "--nonblocking",
+                    "--nonblocking",  # (--native would need it to stop the process: refused with this)
+                    "--threads",
                     "-r",
                     "200",
                     "-d",
@@ -300,10 +342,14 @@ def floor_run(n_procs: int, rate: float, seconds: float) -> Run:
         procs = [Proc(name, p.pid) for name, p in started]
         for p in procs:
             p.cpu_start_s = cpu_s(p.pid)
+            p.threads_start_s = thread_cpu_s(p.pid)
         t0 = time.monotonic()
         _wait_with_progress("floor", seconds)
         for p in procs:
             p.cpu_end_s = cpu_s(p.pid)
+            end_threads = thread_cpu_s(p.pid)
+            p.threads_s = {k: v - p.threads_start_s.get(k, 0.0) for k, v in end_threads.items()}
+            p.thread_count = _thread_count(p.pid)
         window = time.monotonic() - t0
         # Each link handles about rate × window messages; the sink one per link per period.
         per_link = round(rate * window)
@@ -366,6 +412,15 @@ def report(rig: Run, floor: Run, end: dict[str, Any]) -> dict[str, Any]:
         ["process", "% of one core", "messages handled", "µs CPU per message"],
         floor_rows,
     )
+    # Where in each process: its threads by name (Python's own under the program's name).
+    thread_rows = [
+        [f"{r.what.split(' ')[0]}: {p.name}", ", ".join(f"{k} {v:.1f}" for k, v in p.thread_percent(r.window_s).items()
+                                                      if v >= 0.05)]
+        for r in (rig, floor)
+        for p in r.procs
+        if p.threads_s and p.name != "launcher"
+    ]  # fmt: skip
+    print_table("CPU per thread (% of one core)", ["process", "threads"], thread_rows)
     ratio = rig.total() / floor.total() if floor.total() > 0 else float("nan")
     print(
         f"\nwhole rig {rig.total():.1f} % / floor {floor.total():.1f} % = **{ratio:.2f}×** "
@@ -403,15 +458,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--py-spy",
         metavar="DIR",
         type=Path,
-        help="sample each service with py-spy (--native) over the window, raw stacks into DIR "
+        help="sample each service with py-spy (Python stacks, per thread) over the window, raw stacks into DIR "
         "(distorts the CPU figures a little; profile and measure in separate runs)",
+    )
+    parser.add_argument(
+        "--breakdown",
+        metavar="DIR",
+        type=Path,
+        help="each service times its main functions (thread CPU per call, tests/bench/cpu_breakdown) and "
+        "writes a table per process into DIR when it stops (distorts the CPU figures a little)",
     )
     opts = parser.parse_args(argv)
     if opts.seconds <= 0 or opts.rate <= 0:
         parser.error("--seconds and --rate must be positive")
     print(f"# CPU benchmark on {machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory(prefix="drivesim-cpu-") as tmp:
-        rig, end = rig_run(opts.profile, opts.rate, opts.seconds, Path(tmp), opts.py_spy)
+        rig, end = rig_run(opts.profile, opts.rate, opts.seconds, Path(tmp), opts.py_spy, opts.breakdown)
     services = [p for p in rig.procs if p.name not in ("router", "launcher") and not p.name.startswith("emulator/")]
     floor = floor_run(opts.floor_processes or len(services), opts.rate, opts.seconds)
     result = report(rig, floor, end)
