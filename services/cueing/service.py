@@ -36,6 +36,7 @@ from drivesim.services.cueing.base import (
 HISTORY_FRAMES = 90  # about one second at 90 Hz: what priming sees
 NOMINAL_DT = 1.0 / 90.0
 MAX_DT = 0.25  # a longer gap between frames (pause, reset) is stepped as one nominal frame
+MIN_DT = 1e-5  # a shorter step than 100 kHz of physics is not simulated time but a broken stamp
 ALGORITHM_KEYS = ("algorithm", "study", "classical", "plugin")
 LIMIT_KEYS = ("pitch_min_deg", "pitch_max_deg", "roll_limit_deg", "yaw_limit_deg", "knee")
 
@@ -198,9 +199,15 @@ class CueingService(Core):
         if previous is None:
             return self._dt
         dt = state.sim_time - previous.sim_time
-        if 0.0 < dt <= MAX_DT:
-            self._dt = dt / max(1, state.frame - previous.frame)  # per-frame dt for gaps after this
+        per_frame = dt / max(1, state.frame - previous.frame)
+        if MIN_DT <= dt <= MAX_DT and per_frame >= MIN_DT:
+            self._dt = per_frame  # per-frame dt for gaps after this
             return dt
+        # A step of simulated time no physics makes (none, backwards, a denormal, or spread over
+        # a jump of frames to almost nothing): stepped as one frame of the last good length. Left
+        # as it came, 5e-324 s over two frames made the per-frame dt 0.0 and the filters divided
+        # by it (seen under the flood).
+        self.counters.add("bad_frame_dt")
         return self._dt
 
     def params_changed(self, changed: dict[str, Any]) -> None:

@@ -65,6 +65,34 @@ def test_a_repeated_frame_is_not_answered_twice_and_gaps_are_counted() -> None:
     assert counters["duplicate_frames"] == 1 and counters["frames_skipped"] == 3
 
 
+@pytest.mark.parametrize("algorithm", ["study", "classical"])
+def test_simulated_time_that_no_physics_makes_is_stepped_as_one_good_frame(algorithm: str) -> None:
+    """Under the flood: a state 5e-324 s after the last, two frames on, made the per-frame dt
+    0.0 (an underflow), and the next state without a good dt divided the classical tilt filter
+    by it. Each bad step is counted and stepped as one frame of the last good length."""
+    core = make(algorithm=algorithm)
+    feed(core, vehicle_state(0))  # simulated time 0.0
+    for state in (vehicle_state(2, sim_time=5e-324, ax=3.0), vehicle_state(3, sim_time=5e-324, ax=-3.0)):
+        (cmd,) = feed(core, state)  # 5e-324 s over two frames, then no time at all
+        assert all(math.isfinite(v) for v in (cmd.pose.pitch, cmd.pose.roll, cmd.pose.yaw))
+    for k in range(4, 10):
+        feed(core, vehicle_state(k))
+    base = vehicle_state(9)
+    hostile = [
+        vehicle_state(11, sim_time=base.sim_time + 5e-324, ax=1e308),
+        vehicle_state(12, sim_time=base.sim_time + 5e-324),  # no time at all since the last
+        vehicle_state(13, sim_time=base.sim_time - 1.0),  # backwards
+        vehicle_state(14, sim_time=math.nextafter(base.sim_time, math.inf)),
+        vehicle_state(2**62, sim_time=base.sim_time + 0.1),  # 0.1 s over an absurd jump of frames
+        vehicle_state(2**62 + 1, sim_time=base.sim_time + 0.1),
+    ]
+    for state in hostile:
+        (cmd,) = feed(core, state)
+        assert all(math.isfinite(v) for v in (cmd.pose.pitch, cmd.pose.roll, cmd.pose.yaw))
+    assert core.counters.snapshot()["bad_frame_dt"] == 2 + len(hostile)
+    assert core._dt == pytest.approx(DT)
+
+
 def test_filters_run_on_simulated_time_so_a_skipped_frame_keeps_the_dynamics() -> None:
     every, skipping = make(algorithm="classical"), make(algorithm="classical")
     for k in range(0, 900):
