@@ -4,6 +4,8 @@ behind pyserial, and commands over Zenoh."""
 from __future__ import annotations
 
 import math
+import os
+import random
 import signal
 import threading
 import time
@@ -16,6 +18,8 @@ import pytest
 from drivesim.common.bus import Bus
 from drivesim.common.messages import ControlReply, ControlRequest, PlatformCommand, PlatformMode, Pose
 from drivesim.common.runtime import wait_until
+from drivesim.services.platform.envelope import EnvelopeLimits
+from drivesim.services.platform.kinematics import KinematicsConfig, SeatPose, pose_to_counts
 from tests.conftest import Rig
 from tests.support.arming import arm_until_active
 
@@ -28,13 +32,21 @@ class Stream:
     def __init__(self, bus: Bus, instance: str = "study") -> None:
         self.pub = bus.publisher("platform_command", instance=instance)
         self.instance = instance
-        self.pitch = 0.0
+        self.pose = Pose(pitch=0.0, roll=0.0, yaw=0.0)
         self.frame = 0
         self.running = True
         self.last_sent_wall_ns = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
+
+    @property
+    def pitch(self) -> float:
+        return self.pose.pitch
+
+    @pitch.setter
+    def pitch(self, value: float) -> None:
+        self.pose = Pose(pitch=value, roll=self.pose.roll, yaw=self.pose.yaw)
 
     def _run(self) -> None:
         period = 1 / 90
@@ -45,7 +57,7 @@ class Stream:
                 self.pub.put(
                     PlatformCommand(
                         frame=self.frame,
-                        pose=Pose(pitch=self.pitch, roll=0.0, yaw=0.0),
+                        pose=self.pose,
                         instance=self.instance,
                         algorithm="test",
                     )
@@ -178,36 +190,91 @@ def test_unplug_faults_within_50_ms_and_replug_needs_rearm(stack: tuple[Rig, Bus
     assert emulator_targets(bus) > before
 
 
+# R8 asks for 100 restarts at random poses: DRIVESIM_R8_RESTARTS=100 by hand; CI runs 1.
+R8_RESTARTS = int(os.environ.get("DRIVESIM_R8_RESTARTS", "1"))
+R8_HELD_COUNTS = 6  # 8-bit read-back (4 counts) plus rounding: a restart from anywhere else is > 40 off
+
+
+def _tilted_pose(rng: random.Random) -> Pose:
+    """A pose inside the default envelope (80 % of each bound and of the front travel) that turns at
+    least one motor more than 60 counts off centre, so a restart that did not start there shows."""
+    lim, kin = EnvelopeLimits(), KinematicsConfig()
+    while True:
+        pitch = rng.uniform(0.8 * lim.pitch_min_deg, 0.8 * lim.pitch_max_deg)
+        roll = rng.uniform(-0.8, 0.8) * lim.roll_max_deg
+        yaw = rng.uniform(-0.8, 0.8) * lim.yaw_max_deg
+        g = kin.geometry
+        if g.pitch_gain * abs(pitch) + g.roll_gain * abs(roll) > 0.8 * lim.front_travel_deg:
+            continue
+        pose = SeatPose(math.radians(pitch), math.radians(roll), math.radians(yaw))
+        if max(abs(c - 512) for c in pose_to_counts(pose, kin)) > 60:
+            return Pose(pitch=pose.pitch, roll=pose.roll, yaw=pose.yaw)
+
+
+def _writes_since(bus: Bus, index: int) -> list[list[float]]:
+    """Every whole target write ([time_s, A, B, C]) the emulator received from write ``index`` on."""
+    writes: list[list[float]] = []
+    while True:
+        reply = control(bus, "emulator", "frames", since_index=index + len(writes))
+        assert reply.ok, reply.error
+        chunk = reply.result["frames"]
+        assert isinstance(chunk, list)
+        if not chunk:
+            return writes
+        writes += chunk
+
+
 def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig, Bus, Stream, str]) -> None:
+    """kill -9 the platform with the seat tilted, start a new one: every target it writes, from the
+    first, is where the seat was held. By hand, R8's 100 at random poses: DRIVESIM_R8_RESTARTS=100."""
     rig, bus, stream, link = stack
-    stream.pitch = math.radians(4.0)
-    arm_and_wait_active(bus)
+    rng = random.Random(8)
     status = bus.subscriber("platform_state", "latest")
+    worst = 0.0
+    started = time.monotonic()
+    for trial in range(R8_RESTARTS):
+        stream.pose = Pose(pitch=math.radians(4.0), roll=0.0, yaw=0.0) if trial == 0 else _tilted_pose(rng)
+        if trial == 0:
+            arm_and_wait_active(bus)
 
-    def tilted() -> bool:
-        s = status.latest()
-        return s is not None and abs(s.msg.delivered.pitch - stream.pitch) < 0.003
+        def tilted(pose: Pose = stream.pose) -> bool:
+            s = status.latest()
+            if s is None:
+                return False
+            d = s.msg.delivered
+            return max(abs(d.pitch - pose.pitch), abs(d.roll - pose.roll), abs(d.yaw - pose.yaw)) < 0.003
 
-    assert wait_until(tilted, 15.0)
-    platform = next(p for p in rig.procs if "platform" in p.args)  # type: ignore[operator]
-    platform.send_signal(signal.SIGKILL)
-    platform.wait()
-    res = bus.query("status", service="emulator", instance="main")
-    held = res.replies[0][1].detail["positions"]
-    assert abs(held[0] - 512) > 40  # the firmware holds the tilted seat
+        def settled() -> bool:  # the motors stand on their targets: what the firmware holds is where they are
+            d = emulator_detail(bus)
+            return max(abs(p - t) for p, t in zip(d["positions"], d["targets"], strict=True)) <= 1.0
 
-    rig.drivesim("run", "platform", "--set", f'serial_port="{link}"')
-    # Restarted after a crash: the port its predecessor held stays closed until the operator
-    # reconnects (a stock SMC3 would reset on the open, with someone maybe seated).
-    assert wait_until(lambda: _answers(bus), 20.0)
-    time.sleep(0.5)
-    assert platform_detail(bus)["port_opens"] == 0 and not platform_detail(bus)["link_ok"]
-    assert control(bus, "platform", "reconnect", confirm=True).ok
-    before = emulator_targets(bus)
-    arm_and_wait_active(bus)
-    res = bus.query("status", service="emulator", instance="main")
-    detail = res.replies[0][1].detail
-    assert detail["target_frames"] > before
-    # No jump: the new process started where the seat was and the targets never left it.
-    for measured, target in zip(held, detail["targets"], strict=True):
-        assert abs(measured - target) <= 6, (held, detail["targets"])
+        assert wait_until(tilted, 15.0), (trial, stream.pose)
+        assert wait_until(settled, 5.0), trial
+        platform = [p for p in rig.procs if "platform" in p.args and p.poll() is None]  # type: ignore[operator]
+        assert len(platform) == 1
+        platform[0].send_signal(signal.SIGKILL)
+        platform[0].wait()
+        held = emulator_detail(bus)["positions"]
+        assert max(abs(h - 512) for h in held) > 40, (trial, held)  # the firmware holds the tilted seat
+        first_new = control(bus, "emulator", "frames", since_index=0, max=1).result["total"]
+        assert isinstance(first_new, int)
+
+        rig.drivesim("run", "platform", "--set", f'serial_port="{link}"')
+        # Restarted after a crash: the port its predecessor held stays closed until the operator
+        # reconnects (a stock SMC3 would reset on the open, with someone maybe seated).
+        assert wait_until(lambda: _answers(bus), 20.0), trial
+        time.sleep(0.5)
+        assert platform_detail(bus)["port_opens"] == 0 and not platform_detail(bus)["link_ok"], trial
+        assert control(bus, "platform", "reconnect", confirm=True).ok, trial
+        arm_and_wait_active(bus)
+        writes = _writes_since(bus, first_new)
+        assert writes, trial
+        # No jump: the new process started where the seat was and no target it wrote ever left it.
+        offs = [max(abs(w[1 + i] - held[i]) for i in range(3)) for w in writes]
+        off = max(offs)
+        assert off <= R8_HELD_COUNTS, (trial, stream.pose, held, writes[offs.index(off)], f"write {offs.index(off)}")
+        worst = max(worst, off)
+    print(
+        f"\nR8: {R8_RESTARTS} kill -9 + restarts at random poses in {time.monotonic() - started:.0f} s: "
+        f"every target written after each restart within {worst:.0f} counts of the held position"
+    )
