@@ -16,6 +16,7 @@ from drivesim.common.runtime import wait_until
 
 from ..conftest import Rig
 from .conftest import (
+    BURST,
     BURST_KEYS,
     burst_sent,
     channel_received,
@@ -179,32 +180,49 @@ def test_start_split_stop_ids_and_rotation(rig: Rig, tmp_path: Path) -> None:
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
-def test_kill_9_mid_session_then_recover_keeps_all_but_the_last_second(rig: Rig, tmp_path: Path) -> None:
-    out = tmp_path / "runs"
-    rate = 500
-    recorder = start_recorder(rig, out, "flush_interval_s=0.5")
-    with rig.client() as bus:
-        wait_recording(bus)
-        sent_at_kill = kill_9_mid_burst(rig, bus, recorder, rate)
-    parts = list(out.glob("*.mcap.part"))
-    assert len(parts) == 1 and not list(out.glob("*.mcap"))
+# R24 asks for 20 kills: DRIVESIM_R24_KILLS=20 by hand (about 15 s each); CI runs 1.
+R24_KILLS = int(os.environ.get("DRIVESIM_R24_KILLS", "1"))
 
-    done = run_tool("recover", str(parts[0]), "--json")
-    assert done.returncode == 0, done.stderr
-    report = json.loads(done.stdout)
-    fixed = Path(report["output"])
-    assert fixed.name == parts[0].name.removesuffix(".part")
-    rec = read_recording(fixed)  # the official reader opens it, summary and all
-    with open_recording(fixed) as reader:
-        count = reader.message_count()
-    assert count is not None and count > 0
-    assert "drivesim.session" in rec.metadata and "drivesim.recovered" in rec.metadata
-    for key in BURST_KEYS:
-        seqs = rec.seqs(f"drivesim/{rig.name}/{key}")
-        assert seqs == list(range(len(seqs))), f"{key}: a hole inside the recovered part"
-        missing = sent_at_kill - len(seqs)
-        # What a crash may lose: the open chunk (≤ flush_interval_s) plus what was in flight.
-        assert 0 <= missing <= rate * 1.0, f"{key}: {missing} of {sent_at_kill} lost (> 1 s at {rate} Hz)"
+
+def test_kill_9_mid_session_then_recover_keeps_all_but_the_last_second(rig: Rig, tmp_path: Path) -> None:
+    rate = 500
+    lost: list[int] = []  # per key and kill: sent by the kill, not in the recovered file
+    for trial in range(R24_KILLS):
+        out = tmp_path / f"runs-{trial}"
+        recorder = start_recorder(rig, out, "flush_interval_s=0.5")
+        with rig.client() as bus:
+            wait_recording(bus)
+            sent_at_kill = kill_9_mid_burst(rig, bus, recorder, rate)
+            # The next trial's burst counts from 0 again: this one goes first.
+            for burst in [p for p in rig.procs if BURST in p.args and p.poll() is None]:  # type: ignore[operator]
+                burst.terminate()
+                burst.wait(timeout=10)
+        parts = list(out.glob("*.mcap.part"))
+        assert len(parts) == 1 and not list(out.glob("*.mcap")), trial
+
+        done = run_tool("recover", str(parts[0]), "--json")
+        assert done.returncode == 0, (trial, done.stderr)
+        report = json.loads(done.stdout)
+        fixed = Path(report["output"])
+        assert fixed.name == parts[0].name.removesuffix(".part")
+        rec = read_recording(fixed)  # the official reader opens it, summary and all
+        with open_recording(fixed) as reader:
+            count = reader.message_count()
+        assert count is not None and count > 0
+        assert "drivesim.session" in rec.metadata and "drivesim.recovered" in rec.metadata
+        for key in BURST_KEYS:
+            seqs = rec.seqs(f"drivesim/{rig.name}/{key}")
+            assert seqs == list(range(len(seqs))), f"trial {trial}, {key}: a hole inside the recovered part"
+            missing = sent_at_kill - len(seqs)
+            # What a crash may lose: the open chunk (≤ flush_interval_s) plus what was in flight.
+            assert 0 <= missing <= rate * 1.0, (
+                f"trial {trial}, {key}: {missing} of {sent_at_kill} lost (> 1 s at {rate} Hz)"
+            )
+            lost.append(missing)
+        if R24_KILLS > 1:
+            print(f"R24 kill {trial + 1}: {sent_at_kill} sent, lost {lost[-3:]} per key", flush=True)
+    worst = max(lost)
+    print(f"\nR24: {R24_KILLS} kill -9 + recover, at most {worst} messages ({worst / rate:.2f} s at {rate} Hz) lost")
 
 
 def test_physics_at_1000_hz_with_live_controls_recorded_without_loss(rig: Rig, tmp_path: Path) -> None:
