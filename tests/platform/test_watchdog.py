@@ -74,6 +74,8 @@ def test_every_stop_of_the_setpoints_starts_a_park_within_120_ms() -> None:
         assert max(abs(a - b) for a, b in zip(rest, SeatPose(0.0, 0.0, 0.0), strict=True)) <= math.radians(0.5)
         parked_at = next(t for t, _c, m, _w in d.steps if m is Mode.PARKED)
         assert parked_at - last_valid <= 3000 * MS, (trial, (parked_at - last_valid) / 1e6)
+        if (trial + 1) % 50 == 0:  # a by-hand run of 1000 takes long: show how far it got (with -s)
+            print(f"R2: {trial + 1} of {TRIALS} stops, worst first park frame so far {worst_ms:.1f} ms", flush=True)
     print(f"\nR2: {TRIALS} stops, first park frame at most {worst_ms:.1f} ms after the last valid setpoint")
 
 
