@@ -318,7 +318,8 @@ class CoreMachine(RuleBasedStateMachine):
         check_frames(self.rig.plant.frames, CFG.limits, CFG.kinematics)
 
 
-# R17 asks for >= 5000 sequences: DRIVESIM_R17_SEQUENCES=5000 by hand (about ten minutes); CI runs 60.
+# R17 asks for >= 5000 sequences: DRIVESIM_R17_SEQUENCES=5000 by hand with --timeout=0 (pytest's 300 s
+# timeout ends it otherwise; 2.5 min of CPU, 11 min at load 9-15); CI runs 60.
 CoreMachine.TestCase.settings = settings(
     max_examples=int(os.environ.get("DRIVESIM_R17_SEQUENCES", "60")), stateful_step_count=30, deadline=None
 )
