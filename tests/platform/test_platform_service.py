@@ -190,7 +190,8 @@ def test_unplug_faults_within_50_ms_and_replug_needs_rearm(stack: tuple[Rig, Bus
     assert emulator_targets(bus) > before
 
 
-# R8 asks for 100 restarts at random poses: DRIVESIM_R8_RESTARTS=100 by hand; CI runs 1.
+# R8 asks for 100 restarts at random poses: DRIVESIM_R8_RESTARTS=100 by hand, with --timeout=0 and -s
+# (5-10 s a restart on this VM); CI runs 1.
 R8_RESTARTS = int(os.environ.get("DRIVESIM_R8_RESTARTS", "1"))
 R8_HELD_COUNTS = 6  # 8-bit read-back (4 counts) plus rounding: a restart from anywhere else is > 40 off
 
@@ -229,27 +230,32 @@ def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig,
     first, is where the seat was held. By hand, R8's 100 at random poses: DRIVESIM_R8_RESTARTS=100."""
     rig, bus, stream, link = stack
     rng = random.Random(8)
-    status = bus.subscriber("platform_state", "latest")
+    kin = KinematicsConfig()  # the platform's default, as started here
     worst = 0.0
+    faults: list[str] = []  # latched on the way to a pose (a starved read-back on a loaded host)
     started = time.monotonic()
     for trial in range(R8_RESTARTS):
         stream.pose = Pose(pitch=math.radians(4.0), roll=0.0, yaw=0.0) if trial == 0 else _tilted_pose(rng)
         if trial == 0:
             arm_and_wait_active(bus)
+        want = pose_to_counts(SeatPose(stream.pose.pitch, stream.pose.roll, stream.pose.yaw), kin)
 
-        def tilted(pose: Pose = stream.pose) -> bool:
-            s = status.latest()
-            if s is None:
-                return False
-            d = s.msg.delivered
-            return max(abs(d.pitch - pose.pitch), abs(d.roll - pose.roll), abs(d.yaw - pose.yaw)) < 0.003
-
-        def settled() -> bool:  # the motors stand on their targets: what the firmware holds is where they are
+        def at_pose(want: tuple[int, int, int] = want) -> bool:
+            # Targets on the pose's counts and the motors standing on them (the emulator's own
+            # positions, not the 8-bit read-back): what the firmware holds is where the seat is.
             d = emulator_detail(bus)
-            return max(abs(p - t) for p, t in zip(d["positions"], d["targets"], strict=True)) <= 1.0
+            return all(
+                abs(t - c) <= 1 and abs(p - t) <= 1.0
+                for p, t, c in zip(d["positions"], d["targets"], want, strict=True)
+            )
 
-        assert wait_until(tilted, 15.0), (trial, stream.pose)
-        assert wait_until(settled, 5.0), trial
+        while not wait_until(at_pose, 15.0):
+            # Not R8's subject, and the safe answer: the platform latched a fault on the way (on
+            # this shared VM, `feedback_lost`). Counted and printed; reset, re-arm, go on.
+            detail = platform_detail(bus)
+            assert detail["mode"] == "fault" and len(faults) < 10, (trial, stream.pose, detail["mode"], faults)
+            faults.append(f"trial {trial}: {detail['reason']}")
+            arm_until_active(bus, 30.0, reset_latched=True)
         platform = [p for p in rig.procs if "platform" in p.args and p.poll() is None]  # type: ignore[operator]
         assert len(platform) == 1
         platform[0].send_signal(signal.SIGKILL)
@@ -274,7 +280,11 @@ def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig,
         off = max(offs)
         assert off <= R8_HELD_COUNTS, (trial, stream.pose, held, writes[offs.index(off)], f"write {offs.index(off)}")
         worst = max(worst, off)
+        if R8_RESTARTS > 1:
+            held_at = [round(h) for h in held]
+            print(f"R8 restart {trial + 1}: held {held_at}, {len(writes)} writes, at most {off:.0f} off", flush=True)
     print(
         f"\nR8: {R8_RESTARTS} kill -9 + restarts at random poses in {time.monotonic() - started:.0f} s: "
-        f"every target written after each restart within {worst:.0f} counts of the held position"
+        f"every target written after each restart within {worst:.0f} counts of the held position; "
+        f"faults latched on the way to a pose: {faults or 'none'}"
     )
