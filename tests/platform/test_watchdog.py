@@ -5,7 +5,8 @@ write slot ahead), park at ≤ 10°/s and ≤ 20°/s² in real time once the sea
 braked within the envelope's limits, and reach the park pose ± 0.5° within 3 s.
 
 The core runs as the shell runs it (commands, own 5 ms ticks, write-slot wake-ups) with an ideal
-plant. CI runs 15 stops; the reference's 1000 are a by-hand run: DRIVESIM_R2_TRIALS=1000."""
+plant. CI runs 15 stops; the reference's 1000 are a by-hand run: DRIVESIM_R2_TRIALS=1000 with
+--timeout=0 and -s (about 2 s of CPU a stop; progress every 50)."""
 
 from __future__ import annotations
 
