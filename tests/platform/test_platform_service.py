@@ -232,7 +232,7 @@ def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig,
     rng = random.Random(8)
     kin = KinematicsConfig()  # the platform's default, as started here
     worst = 0.0
-    faults: list[str] = []  # latched on the way to a pose (a starved read-back on a loaded host)
+    events: list[str] = []  # a fault or park on the way to a pose (a loaded host)
     started = time.monotonic()
     for trial in range(R8_RESTARTS):
         stream.pose = Pose(pitch=math.radians(4.0), roll=0.0, yaw=0.0) if trial == 0 else _tilted_pose(rng)
@@ -250,11 +250,12 @@ def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig,
             )
 
         while not wait_until(at_pose, 15.0):
-            # Not R8's subject, and the safe answer: the platform latched a fault on the way (on
-            # this shared VM, `feedback_lost`). Counted and printed; reset, re-arm, go on.
+            # Not R8's subject, and the safe answers: on the way to the pose the platform latched a
+            # fault (a starved read-back: `feedback_lost`) or parked (this test's own stream thread,
+            # not real-time, late by > 100 ms: `watchdog`). Counted and printed; re-arm, go on.
             detail = platform_detail(bus)
-            assert detail["mode"] == "fault" and len(faults) < 10, (trial, stream.pose, detail["mode"], faults)
-            faults.append(f"trial {trial}: {detail['reason']}")
+            assert detail["mode"] in ("fault", "parked") and len(events) < 10, (trial, stream.pose, detail, events)
+            events.append(f"restart {trial + 1}: {detail['mode']} ({detail['reason']})")
             arm_until_active(bus, 30.0, reset_latched=True)
         platform = [p for p in rig.procs if "platform" in p.args and p.poll() is None]  # type: ignore[operator]
         assert len(platform) == 1
@@ -286,5 +287,5 @@ def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig,
     print(
         f"\nR8: {R8_RESTARTS} kill -9 + restarts at random poses in {time.monotonic() - started:.0f} s: "
         f"every target written after each restart within {worst:.0f} counts of the held position; "
-        f"faults latched on the way to a pose: {faults or 'none'}"
+        f"re-armed on the way to a pose: {events or 'never'}"
     )
