@@ -274,8 +274,13 @@ def test_kill_9_and_restart_resumes_from_the_measured_position(stack: tuple[Rig,
         assert platform_detail(bus)["port_opens"] == 0 and not platform_detail(bus)["link_ok"], trial
         assert control(bus, "platform", "reconnect", confirm=True).ok, trial
         arm_and_wait_active(bus)
-        writes = _writes_since(bus, first_new)
-        assert writes, trial
+        writes: list[list[float]] = []
+
+        def wrote_a_while(writes: list[list[float]] = writes, since: int = first_new) -> bool:
+            writes[:] = _writes_since(bus, since)  # ACTIVE can come before a target reaches the emulator
+            return len(writes) >= 30
+
+        assert wait_until(wrote_a_while, 5.0), (trial, len(writes))
         # No jump: the new process started where the seat was and no target it wrote ever left it.
         offs = [max(abs(w[1 + i] - held[i]) for i in range(3)) for w in writes]
         off = max(offs)
