@@ -175,10 +175,18 @@ class SourceSelector:
         elif src.frame >= 0 and frame - src.frame > MAX_FRAME_JUMP:
             self.counters.add("commands_frame_jump")
             return False
+        elif src.frame < 0 and self.latest_physics_frame >= 0 and frame - self.latest_physics_frame > MAX_FRAME_JUMP:
+            # A new stream's first frame far ahead of physics is junk too (a flood names made-up
+            # instances), and taken it would make every followed frame look thousands late.
+            self.counters.add("commands_frame_jump")
+            return False
         src.pose = pose
         src.frame, src.received_ns, src.alive = frame, received_ns, True
         src.history.append(_Kept(frame, pose, source_stamp_ns, received_ns))
-        self.latest_physics_frame = max(self.latest_physics_frame, frame)
+        if instance in (self.active, self.standby):
+            # Only who may be followed says how far physics has got: any other name on a
+            # cueing key (a made-up one, a stray tool) must not make the followed one look late.
+            self.latest_physics_frame = max(self.latest_physics_frame, frame)
         return True
 
     def physics_frame(self, frame: int) -> None:

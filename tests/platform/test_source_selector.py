@@ -156,6 +156,25 @@ def test_a_lost_instance_without_a_standby_is_reported_once_until_it_speaks_agai
     assert len(lost) == 2 and "missed" in lost[1], lost
 
 
+def test_made_up_instances_far_ahead_neither_fail_over_nor_report_a_loss() -> None:
+    """Under the flood: a command on a made-up instance's key with frame 2**63 - 1 made the
+    physics frame look that far on, so the followed instance 'missed' it all and failed over.
+    Neither a first frame far ahead nor any frame of a name that is neither followed nor standby
+    moves the physics frame."""
+    rig = Rig()
+    rig.run(90)
+    now = rig.now
+    for k, (name, frame) in enumerate(
+        [("ghost", 2**63 - 1), ("ghost2", rig.frame + 800), ("ghost2", rig.frame + 1600)]
+    ):
+        rig.sel.receive(name, frame, cue("spare", 0), source_stamp_ns=now, received_ns=now + k, following=True)
+    assert rig.sel.latest_physics_frame == rig.frame
+    rig.run(90)
+    assert rig.sel.active == "study" and rig.sel.term == 0, rig.events
+    assert not [e for e in rig.events if "lost" in e or "failover" in e], rig.events
+    assert rig.sel.counters.snapshot()["commands_frame_jump"] >= 1
+
+
 def test_an_instance_that_comes_back_never_takes_control() -> None:
     rig = Rig()
     rig.run(90)
