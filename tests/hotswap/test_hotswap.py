@@ -271,6 +271,7 @@ def test_hot_swap_50_round_trips_and_20_kills_reach_every_frame_within_the_limit
                  "--seconds", "600"],
                 env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             )  # fmt: skip
+            rig.procs.append(flooder)  # type: ignore[arg-type]  # ended with the rig if the run fails
 
         # -- 50 round trips ----------------------------------------------------------------
         # A stalled instance (this box has two cores) may be failed over from by the platform

@@ -72,10 +72,12 @@ class Watcher:
 
 
 def load(rig: Rig, role: str, *extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
+    proc = subprocess.Popen(
         [sys.executable, "-m", "tests.load.qos_load", role, "--router", rig.router, "--rig", rig.name, *extra],
         env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
+    rig.procs.append(proc)  # type: ignore[arg-type]  # ended with the rig if the test fails
+    return proc
 
 
 def run_once(rig: Rig, watcher: Watcher, priority: str | None) -> dict[str, float]:
