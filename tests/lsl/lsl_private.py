@@ -117,11 +117,13 @@ def test_the_recorder_records_a_named_lsl_stream_with_its_clock_offsets(rig: Rig
             return st.detail.get("lsl_inlets", {}).get(name, {}).get(key) if st else None
 
         assert wait_until(lambda: inlet_state("state") == "recording" and outlet.have_consumers(), 30.0)
-        pushed = []
+        pushed = []  # (LSL stamp, wall clock just before it, just after it)
         for i in range(50):
+            before = time.time_ns()
             ts = pylsl.local_clock()
+            after = time.time_ns()
             outlet.push_sample([float(i), 0.5 * i], ts)
-            pushed.append((ts, time.time_ns()))
+            pushed.append((ts, before, after))
             time.sleep(0.002)  # a sensor's pace, not a wait for anything
         assert wait_until(lambda: (inlet_state("samples") or 0) >= 50, 20.0)
     recorder.terminate()
@@ -134,8 +136,11 @@ def test_the_recorder_records_a_named_lsl_stream_with_its_clock_offsets(rig: Rig
     assert rec.channels[key].message_encoding == "json" and rec.channels[key].metadata["lsl.type"] == "EDA"
     bodies = [json.loads(m.data) for m in msgs]
     assert [b["sample"] for b in bodies] == [[float(i), 0.5 * i] for i in range(50)]
-    assert [b["timestamp"] for b in bodies] == pytest.approx([ts for ts, _ in pushed], abs=1e-6)
+    assert [b["timestamp"] for b in bodies] == pytest.approx([ts for ts, _, _ in pushed], abs=1e-6)
     assert all(abs(b["clock_offset"]) < 0.01 and b["local_timestamp"] == b["timestamp"] + b["clock_offset"]
                for b in bodies)  # fmt: skip
-    for m, (_, wall_ns) in zip(msgs, pushed, strict=True):
-        assert abs(m.log_time_ns - wall_ns) < 5_000_000  # the sample's time on the wall clock
+    # The sample's time on the wall clock: between the wall-clock reads around its stamp, give or
+    # take the recorder's mapping (bracketed reads, best of five). One read after the push, as
+    # before, put a preemption of the test between stamp and reference (5.5 ms once, in CI).
+    for m, (_, before, after) in zip(msgs, pushed, strict=True):
+        assert before - 1_000_000 <= m.log_time_ns <= after + 1_000_000, (before, m.log_time_ns, after)
