@@ -123,6 +123,18 @@ class Proc:
     threads_s: dict[str, float] = field(default_factory=dict)  # CPU in the window per thread name
     thread_count: int = 0  # threads at the window's end
 
+    def open_window(self) -> None:
+        """Read the process's CPU (whole and per thread) at the window's start."""
+        self.cpu_start_s = cpu_s(self.pid)
+        self.threads_start_s = thread_cpu_s(self.pid)
+
+    def close_window(self) -> None:
+        """Read it again at the window's end: the CPU in between, per thread too."""
+        self.cpu_end_s = cpu_s(self.pid)
+        end_threads = thread_cpu_s(self.pid)
+        self.threads_s = {k: v - self.threads_start_s.get(k, 0.0) for k, v in end_threads.items()}
+        self.thread_count = _thread_count(self.pid)
+
     def thread_percent(self, window_s: float) -> dict[str, float]:
         return {k: 100.0 * v / window_s for k, v in sorted(self.threads_s.items(), key=lambda kv: -kv[1])}
 
@@ -231,16 +243,12 @@ def rig_run(
             procs = [Proc(process_name(pid), pid) for pid in children(up.pid)] + [Proc("launcher", up.pid)]
             before = statuses(bus)
             for p in procs:
-                p.cpu_start_s = cpu_s(p.pid)
-                p.threads_start_s = thread_cpu_s(p.pid)
+                p.open_window()
             t0 = time.monotonic()
             spies = _start_py_spy(procs, seconds, py_spy) if py_spy else []
             _wait_with_progress("rig", seconds)
             for p in procs:
-                p.cpu_end_s = cpu_s(p.pid)
-                end_threads = thread_cpu_s(p.pid)
-                p.threads_s = {k: v - p.threads_start_s.get(k, 0.0) for k, v in end_threads.items()}
-                p.thread_count = _thread_count(p.pid)
+                p.close_window()
             window = time.monotonic() - t0
             after = statuses(bus)
             for spy in spies:
@@ -341,15 +349,11 @@ def floor_run(n_procs: int, rate: float, seconds: float) -> Run:
         time.sleep(2.0)
         procs = [Proc(name, p.pid) for name, p in started]
         for p in procs:
-            p.cpu_start_s = cpu_s(p.pid)
-            p.threads_start_s = thread_cpu_s(p.pid)
+            p.open_window()
         t0 = time.monotonic()
         _wait_with_progress("floor", seconds)
         for p in procs:
-            p.cpu_end_s = cpu_s(p.pid)
-            end_threads = thread_cpu_s(p.pid)
-            p.threads_s = {k: v - p.threads_start_s.get(k, 0.0) for k, v in end_threads.items()}
-            p.thread_count = _thread_count(p.pid)
+            p.close_window()
         window = time.monotonic() - t0
         # Each link handles about rate × window messages; the sink one per link per period.
         per_link = round(rate * window)
