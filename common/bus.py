@@ -193,6 +193,11 @@ class Subscriber(Generic[M]):
     time of the take, ``received`` and the rate count what was taken, a bad payload that a newer
     one replaced before the take is never seen, and a queue past ``maxlen`` loses its oldest
     uncounted. Needs ``on_message`` and ``waker`` unset (nothing runs on arrival).
+
+    ``stamp_arrival`` (with ``pull``): one line of Python runs per arrival, on Zenoh's callback
+    thread, and only stamps it (the monotonic clock) and keeps the undecoded sample; the decode
+    still waits for the take. ``recv_ns`` is then the arrival, not the take: for a consumer whose
+    timing follows the arrivals (the platform's write grid) but who takes them later.
     """
 
     def __init__(
@@ -205,11 +210,14 @@ class Subscriber(Generic[M]):
         maxlen: int,
         on_message: Callable[[Received[M]], None] | None,
         pull: bool = False,
+        stamp_arrival: bool = False,
     ) -> None:
         if topic_.msg_type is None:
             raise ValueError(f"topic {topic_.name} carries no messages")
         if pull and (on_message is not None or waker is not None):
             raise ValueError("a pull subscriber runs nothing on arrival: no on_message, no waker")
+        if stamp_arrival and not pull:
+            raise ValueError("stamp_arrival is for a pull subscriber (a pushed sample is stamped as it comes)")
         self.topic = topic_
         # Topic is not generic: the caller names the type of the topic it subscribes to.
         self.type = cast("type[M]", topic_.msg_type)
@@ -229,7 +237,17 @@ class Subscriber(Generic[M]):
         self._own = threading.Event()  # set when a message arrived since the last take
         self.pull = pull
         self._z: Any
-        if pull:
+        # Arrivals stamped and kept undecoded (stamp_arrival): a bounded deque, the oldest go first.
+        self._stamped: collections.deque[tuple[int, zenoh.Sample]] | None = None
+        if stamp_arrival:
+            self._stamped = stamped = collections.deque(maxlen=1 if mode == "latest" else maxlen)
+            monotonic_ns = time.monotonic_ns
+
+            def stash(sample: zenoh.Sample) -> None:
+                stamped.append((monotonic_ns(), sample))  # atomic under the interpreter lock
+
+            self._z = bus.session.declare_subscriber(key_expr, stash)
+        elif pull:
             ring: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(
                 1 if mode == "latest" else maxlen
             )
@@ -237,8 +255,9 @@ class Subscriber(Generic[M]):
         else:
             self._z = bus.session.declare_subscriber(key_expr, self._on_sample)
 
-    def _receive(self, sample: zenoh.Sample) -> Received[M] | None:
-        """Decode one sample; a bad payload is counted and logged, never raised."""
+    def _receive(self, sample: zenoh.Sample, recv_ns: int | None = None) -> Received[M] | None:
+        """Decode one sample (arrived at ``recv_ns``, else now); a bad payload is counted and
+        logged, never raised."""
         key = str(sample.key_expr)
         try:
             if sample.kind != zenoh.SampleKind.PUT:
@@ -256,10 +275,16 @@ class Subscriber(Generic[M]):
             return None
         ts = sample.timestamp
         publish_ns = ts.get_time_as_ntp64().as_nanos() if ts is not None else 0
-        return Received(msg, key, time.monotonic_ns(), publish_ns)
+        return Received(msg, key, time.monotonic_ns() if recv_ns is None else recv_ns, publish_ns)
 
     def _pull(self) -> None:
         """Take what waits in the ring (a pull subscriber) into the latest slot or the queue."""
+        stamped = self._stamped
+        if stamped is not None:
+            while stamped:
+                recv_ns, sample = stamped.popleft()
+                self._store(self._receive(sample, recv_ns))
+            return
         while True:
             try:
                 sample = self._z.try_recv()
@@ -569,12 +594,13 @@ class Bus:
         maxlen: int = 10_000,
         on_message: Callable[[Received[Any]], None] | None = None,
         pull: bool = False,
+        stamp_arrival: bool = False,
         **values: str,
     ) -> Subscriber[Any]:
-        """Subscribe to a topic; unset placeholders match every instance (``pull``: see
-        :class:`Subscriber`)."""
+        """Subscribe to a topic; unset placeholders match every instance (``pull`` and
+        ``stamp_arrival``: see :class:`Subscriber`)."""
         t = topic(topic_name)
-        sub = Subscriber(self, t, t.pattern(self.rig, **values), mode, waker, maxlen, on_message, pull)
+        sub = Subscriber(self, t, t.pattern(self.rig, **values), mode, waker, maxlen, on_message, pull, stamp_arrival)
         return self._track(sub)
 
     def subscribe_raw(self, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> Any:

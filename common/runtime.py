@@ -75,6 +75,8 @@ class Input:
     this process runs when a message arrives; what waits is fetched and decoded when the core
     looks at the input (``inbox.fresh``/``latest``/``queued``), so an input the core reads
     rarely, or after its outputs, costs nothing on arrival (see ``bus.Subscriber``).
+    ``stamp_arrival`` (pull only): each arrival is stamped as it comes (still decoded at the
+    take), so ``recv_ns`` is the arrival, not the take.
     """
 
     topic: str
@@ -82,11 +84,14 @@ class Input:
     trigger: bool = False
     values: dict[str, str] = field(default_factory=dict)
     pull: bool = False
+    stamp_arrival: bool = False
     maxlen: int = 10_000  # a queue's bound (the oldest go first)
 
     def __post_init__(self) -> None:
         if self.pull and self.trigger:
             raise ValueError(f"input {self.topic}: a pull input cannot trigger (nothing runs on arrival)")
+        if self.stamp_arrival and not self.pull:
+            raise ValueError(f"input {self.topic}: stamp_arrival is for a pull input")
 
 
 @dataclass(frozen=True)
@@ -325,6 +330,7 @@ class ServiceShell:
                 spec.mode,
                 on_message=self._on_trigger if spec.trigger else None,
                 pull=spec.pull,
+                stamp_arrival=spec.stamp_arrival,
                 maxlen=spec.maxlen,
                 waker=None,  # given, so the type checker matches **spec.values to placeholders alone
                 **spec.values,

@@ -7,6 +7,7 @@ router and sessions; a callback subscriber on the same key tells when the sample
 from __future__ import annotations
 
 import threading
+import time
 import typing
 
 import pytest
@@ -59,6 +60,29 @@ def test_a_pull_queue_keeps_every_message_in_order(rig: Rig) -> None:
         assert wait_until(lambda: witness.received >= 30, 10.0), witness.received
         assert [item.msg.detail for item in pulled.drain()] == [str(n) for n in range(30)]
         assert pulled.drain() == []
+
+
+def test_a_stamped_pull_queue_carries_each_arrival_time_not_the_take(rig: Rig) -> None:
+    # The platform's write grid follows the commands' arrivals while its loop takes them later.
+    with rig.client() as bus:
+        witness = bus.subscriber("platform_events", "queue")
+        pulled = bus.subscriber("platform_events", "queue", pull=True, stamp_arrival=True, maxlen=64)
+        pub = bus.publisher("platform_events")
+        for n in range(10):
+            pub.put(event(n))
+        assert wait_until(lambda: witness.received >= 10, 10.0), witness.received
+        assert pulled.received == 0 and pulled.rejected == 0  # stamped, not decoded
+        arrived = {item.msg.detail: item.recv_ns for item in witness.drain()}
+        taken_after_ns = time.monotonic_ns()
+        items = pulled.drain()
+        assert [item.msg.detail for item in items] == [str(n) for n in range(10)]
+        for item in items:
+            # Stamped on arrival (within the two callbacks' spread): a take's stamp would come
+            # after taken_after_ns.
+            assert item.recv_ns < taken_after_ns
+            assert abs(item.recv_ns - arrived[item.msg.detail]) < 50_000_000
+        with pytest.raises(ValueError, match="stamp_arrival"):
+            bus.subscriber("platform_events", "queue", stamp_arrival=True)
 
 
 def test_a_bad_payload_is_counted_when_taken_and_never_raised(rig: Rig) -> None:

@@ -86,6 +86,10 @@ HOLD_TOLERANCE_COUNTS = 9.0
 # slots starts a new grid.
 PHASE_STEP_NS = 100_000
 PHASE_MARGIN_NS = 200_000
+# The arrivals it follows (2.8 s at 90 Hz), and where among them: after all but one in 200, so
+# the few commands later than their slot (they wait for the next) stay under the p99 of latency.
+PHASE_WINDOW = 256
+PHASE_QUANTILE = 99.5
 MAX_CATCH_UP_SLOTS = 12
 STARVED_NS = 50_000_000  # a gap between steps this long means the loop was starved
 
@@ -430,7 +434,7 @@ class SafetyController:
         self.commanded_pose: SeatPose | None = None
         self._emitting = False
         self._next_frame_ns = now_ns  # the next write slot (a uniform grid while frames go out)
-        self._arrivals: deque[int] = deque(maxlen=128)  # receive times of the followed commands
+        self._arrivals: deque[int] = deque(maxlen=PHASE_WINDOW)  # receive times of the followed commands
         self._steer_ns = 0  # what is left of the grid's phase correction
         self._slots_since_steer = 0
         self._park_fast = False
@@ -626,24 +630,37 @@ class SafetyController:
         return self._emitting and self.link_ok and now_ns >= self._next_frame_ns
 
     def _phase_step(self) -> int:
-        """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS): towards just after the 99th
-        percentile of the recent arrivals' phases relative to the grid, plus a margin."""
+        """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS): towards just after the
+        PHASE_QUANTILE of the recent arrivals' phases, plus a margin.
+
+        The phases are taken over the command period (one or more whole slots: two at 90 Hz),
+        centred on their median, so a spread of arrivals up to a whole command period is seen as
+        it is, not wrapped around one slot. Any slot of the grid may be the one just after them:
+        the shift is the nearest one, within half a slot."""
         self._slots_since_steer += 1
         arrivals = self._arrivals
         if self.mode not in (Mode.SOFT_START, Mode.ACTIVE) or len(arrivals) < 16:
             return 0
         if self._slots_since_steer >= 8:
             self._slots_since_steer = 0
-            slot, ref, half = self._frame_ns, self._next_frame_ns, self._frame_ns // 2
+            slot = self._frame_ns
             mean_gap = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
-            if not 0.9 * slot <= mean_gap <= 1.1 * slot:
-                # Not one command per frame period (a stream at another rate, a burst after a
-                # stall): there is no phase to lock onto; the grid keeps its own.
+            slots_per_command = max(1, round(mean_gap / slot))
+            if abs(mean_gap - slots_per_command * slot) > 0.1 * slot:
+                # Not one command per whole number of slots (a stream at another rate, a burst
+                # after a stall): there is no phase to lock onto; the grid keeps its own.
                 self._steer_ns = 0
                 return 0
-            # Each arrival's phase relative to the slots, in (-T/2, T/2]: > 0 came after its slot.
-            late = [((a - ref + half) % slot) - half for a in arrivals]
-            self._steer_ns = int(percentile(late, 99, rule="above")) + PHASE_MARGIN_NS
+            period = slots_per_command * slot
+            half = period // 2
+            newest = arrivals[-1]
+            # Each arrival's phase against the newest one's, in (-P/2, P/2]; then against their
+            # median, so the bulk sits in the middle of the window.
+            centre = newest + int(percentile([((a - newest + half) % period) - half for a in arrivals], 50))
+            late = [((a - centre + half) % period) - half for a in arrivals]
+            target = centre + int(percentile(late, PHASE_QUANTILE, rule="above")) + PHASE_MARGIN_NS
+            half_slot = slot // 2
+            self._steer_ns = ((target - self._next_frame_ns + half_slot) % slot) - half_slot
         step = max(-PHASE_STEP_NS, min(PHASE_STEP_NS, self._steer_ns))
         self._steer_ns -= step
         return step

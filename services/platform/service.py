@@ -279,8 +279,9 @@ class PlatformService(Core):
             # arrives, so a flood of junk on the command keys (anyone may put on an open rig) is
             # never decoded there, holding the interpreter lock the watchdog's loop needs. The
             # loop takes what waits at each write slot and own tick (the write waits for its slot
-            # anyway); a command's receive time is then the take, at most one slot late.
-            "commands": Input("platform_command", mode="queue", pull=True, maxlen=COMMAND_QUEUE),
+            # anyway). Each arrival is stamped as it comes (nothing else runs then): the write
+            # grid's phase follows the arrivals, and a take's time would only show the grid.
+            "commands": Input("platform_command", mode="queue", pull=True, stamp_arrival=True, maxlen=COMMAND_QUEUE),
             # Only the newest frame number, for failover: read after the write (pull), so the
             # state that wakes cueing for this frame does not also wake this process.
             "vehicle": Input("vehicle_state", mode="latest", pull=True),

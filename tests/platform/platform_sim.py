@@ -294,6 +294,7 @@ class Drive:
         if wake is not None:
             events.append((max(wake, self.now), 2))
         heapq.heapify(events)
+        waking_at = wake  # the one wake-up for a slot the shell keeps (it sleeps until one deadline)
         while events:
             now, kind = heapq.heappop(events)
             if now < self.now or now >= end_ns:
@@ -304,8 +305,9 @@ class Drive:
                 cmd = PoseCommand(self.frame, now, now, *pose_fn(now))
             self.step(now, cmd)
             wake = self.safety.next_write_ns()
-            if wake is not None and wake > now:
+            if wake is not None and wake > now and wake != waking_at:
                 heapq.heappush(events, (wake, 2))
+                waking_at = wake
         self.now = end_ns
 
     def step(self, now: int, cmd: PoseCommand | None) -> None:

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivesim.services.platform.core import PHASE_STEP_NS, Mode, SafetyConfig
+from drivesim.services.platform.core import PHASE_MARGIN_NS, PHASE_STEP_NS, Mode, SafetyConfig
 from drivesim.services.platform.envelope import EnvelopeLimits, EnvelopeRegion
 from drivesim.services.platform.kinematics import SeatPose
 from tests.platform.platform_sim import MS, Drive, real_time_violations
@@ -48,6 +48,42 @@ def test_at_90_hz_every_command_is_written_within_half_a_frame_of_its_arrival() 
     for a in came[:-1]:
         first = next(t for t in writes if t >= a)
         assert first - a <= PERIOD_NS + PHASE_STEP_NS, (first - a) / 1e6
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    offset_ms=st.floats(0.0, 11.0),
+    shift_ms=st.floats(-5.0, 5.0),
+    jitter_ms=st.floats(0.0, 4.5),
+    seed=st.integers(0, 2**16),
+)
+def test_at_90_hz_the_grid_locks_just_after_the_arrivals(
+    offset_ms: float, shift_ms: float, jitter_ms: float, seed: int
+) -> None:
+    # Two slots per command: the grid's phase is locked modulo one slot, just after nearly all
+    # arrivals, so a command waits for its slot about the margin, not up to half a frame; and it
+    # locks again when the stream's phase moves (a switch to another cueing instance).
+    rng = random.Random(seed)
+    d = Drive()
+    d.arm(sway)
+
+    def stream(start_ns: int, offset: float, seconds: int) -> list[int]:
+        return [
+            start_ns + round(k * 1e9 / 90 + (offset + rng.uniform(0.0, jitter_ms)) * MS) for k in range(1, 90 * seconds)
+        ]
+
+    for offset in (offset_ms, offset_ms + shift_ms):
+        start = d.now
+        # Re-locked once the old phase has left the window (PHASE_WINDOW arrivals) and the
+        # steering has moved the grid (PHASE_STEP_NS a slot).
+        d.run(stream(start, offset, 6), sway, start + 6000 * MS)
+        settled = [s for s in d.steps if s[0] >= start + 3500 * MS]
+        writes = [t for t, _cmd, _mode, wrote in settled if wrote]
+        came = [t for t, cmd, _mode, _wrote in settled if cmd]
+        assert all(s[2] is Mode.ACTIVE for s in settled)
+        waits = [next(t for t in writes if t >= a) - a for a in came[:-1]]
+        bound = jitter_ms * MS + PHASE_MARGIN_NS + 3 * PHASE_STEP_NS
+        assert max(waits) <= bound, f"waited up to {max(waits) / 1e6:.2f} ms (bound {bound / 1e6:.2f} ms)"
 
 
 # -- arrival patterns and motions ----------------------------------------------------------------
