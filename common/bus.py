@@ -240,7 +240,10 @@ class Subscriber(Generic[M]):
         # Arrivals stamped and kept undecoded (stamp_arrival): a bounded deque, the oldest go first.
         self._stamped: collections.deque[tuple[int, zenoh.Sample]] | None = None
         if stamp_arrival:
-            self._stamped = stamped = collections.deque(maxlen=1 if mode == "latest" else maxlen)
+            stamped: collections.deque[tuple[int, zenoh.Sample]] = collections.deque(
+                maxlen=1 if mode == "latest" else maxlen
+            )
+            self._stamped = stamped
             monotonic_ns = time.monotonic_ns
 
             def stash(sample: zenoh.Sample) -> None:
