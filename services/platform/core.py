@@ -80,11 +80,13 @@ MOVING_MODES = frozenset({Mode.SOFT_START, Mode.ACTIVE, Mode.PARKING})
 # How far the firmware's read-back target may sit from the read-back position before the seat is
 # held where it stands: both are 8 bit (4 counts a step), so 4 counts of each plus one of margin.
 HOLD_TOLERANCE_COUNTS = 9.0
-# The write grid: its phase moves at most this much per slot (so the spacing stays within
-# ±0.1 ms of the frame period, under 1 % of an 11 ms frame: it re-locks onto a stream 5 ms off in
-# half a second), towards this margin after the late arrivals; a shell late by more than this many
-# slots starts a new grid.
-PHASE_STEP_NS = 100_000
+# The write grid: its phase is set from the commands' arrivals when frames start going out (the
+# seat at rest, nothing written yet), and afterwards moves at most this much per slot: 180 ppm of a
+# 90 Hz slot, far beyond two hosts' clock drift and far inside what rounding targets to counts
+# does to the written motion's rate, acceleration and jerk in real time (a larger step shortens a
+# slot enough to break them: 0.1 ms did). It then lands this margin after the late arrivals; a
+# shell late by more than MAX_CATCH_UP_SLOTS starts a new grid.
+PHASE_STEP_NS = 1_000
 PHASE_MARGIN_NS = 200_000
 # The arrivals it follows (2.8 s at 90 Hz), and where among them: after all but one in 200, so
 # the few commands later than their slot (they wait for the next) stay under the p99 of latency.
@@ -629,38 +631,43 @@ class SafetyController:
         """Whether a step now writes a frame (a command handed in now is written now)."""
         return self._emitting and self.link_ok and now_ns >= self._next_frame_ns
 
-    def _phase_step(self) -> int:
-        """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS): towards just after the
-        PHASE_QUANTILE of the recent arrivals' phases, plus a margin.
+    def _phase_target_ns(self) -> int | None:
+        """A time the write slots should fall on (modulo one slot): just after the PHASE_QUANTILE
+        of the recent arrivals' phases, plus a margin; None without a steady stream to follow.
 
         The phases are taken over the command period (one or more whole slots: two at 90 Hz),
         centred on their median, so a spread of arrivals up to a whole command period is seen as
-        it is, not wrapped around one slot. Any slot of the grid may be the one just after them:
-        the shift is the nearest one, within half a slot."""
-        self._slots_since_steer += 1
+        it is, not wrapped around one slot. Any slot of the grid may be the one just after them."""
         arrivals = self._arrivals
-        if self.mode not in (Mode.SOFT_START, Mode.ACTIVE) or len(arrivals) < 16:
+        if len(arrivals) < 16:
+            return None
+        slot = self._frame_ns
+        mean_gap = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
+        slots_per_command = max(1, round(mean_gap / slot))
+        if abs(mean_gap - slots_per_command * slot) > 0.1 * slot:
+            # Not one command per whole number of slots (a stream at another rate, a burst after a
+            # stall): there is no phase to lock onto; the grid keeps its own.
+            return None
+        period = slots_per_command * slot
+        half = period // 2
+        newest = arrivals[-1]
+        # Each arrival's phase against the newest one's, in (-P/2, P/2]; then against their
+        # median, so the bulk sits in the middle of the window.
+        centre = newest + int(percentile([((a - newest + half) % period) - half for a in arrivals], 50))
+        late = [((a - centre + half) % period) - half for a in arrivals]
+        return centre + int(percentile(late, PHASE_QUANTILE, rule="above")) + PHASE_MARGIN_NS
+
+    def _phase_step(self) -> int:
+        """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS) towards the phase target: the
+        nearest slot to it, within half a slot."""
+        self._slots_since_steer += 1
+        if self.mode not in (Mode.SOFT_START, Mode.ACTIVE):
             return 0
         if self._slots_since_steer >= 8:
             self._slots_since_steer = 0
-            slot = self._frame_ns
-            mean_gap = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
-            slots_per_command = max(1, round(mean_gap / slot))
-            if abs(mean_gap - slots_per_command * slot) > 0.1 * slot:
-                # Not one command per whole number of slots (a stream at another rate, a burst
-                # after a stall): there is no phase to lock onto; the grid keeps its own.
-                self._steer_ns = 0
-                return 0
-            period = slots_per_command * slot
-            half = period // 2
-            newest = arrivals[-1]
-            # Each arrival's phase against the newest one's, in (-P/2, P/2]; then against their
-            # median, so the bulk sits in the middle of the window.
-            centre = newest + int(percentile([((a - newest + half) % period) - half for a in arrivals], 50))
-            late = [((a - centre + half) % period) - half for a in arrivals]
-            target = centre + int(percentile(late, PHASE_QUANTILE, rule="above")) + PHASE_MARGIN_NS
-            half_slot = slot // 2
-            self._steer_ns = ((target - self._next_frame_ns + half_slot) % slot) - half_slot
+            target = self._phase_target_ns()
+            slot, half_slot = self._frame_ns, self._frame_ns // 2
+            self._steer_ns = 0 if target is None else ((target - self._next_frame_ns + half_slot) % slot) - half_slot
         step = max(-PHASE_STEP_NS, min(PHASE_STEP_NS, self._steer_ns))
         self._steer_ns -= step
         return step
@@ -901,7 +908,11 @@ class SafetyController:
         self._soft_prev_target = None
         self._soft_target_velocity = [0.0, 0.0, 0.0]
         self._emitting = True
-        self._next_frame_ns = now_ns
+        # The grid starts on the arrivals' phase (nothing written yet, so its first slot may come
+        # anywhere within one): a command then waits about the margin for its slot from the first.
+        target = self._phase_target_ns()
+        self._next_frame_ns = now_ns if target is None else now_ns + (target - now_ns) % self._frame_ns
+        self._steer_ns = 0
         self._transition(now_ns, Mode.SOFT_START, Reason.STREAM_STEADY)
 
     def _start_park(self, now_ns: int, *, fast: bool, reason: Reason, detail: str = "") -> None:

@@ -320,14 +320,15 @@ class Drive:
             self.write_modes.append((before, self.safety.mode))
         self.steps.append((now, cmd is not None, self.safety.mode, wrote))
 
-    def arm(self, pose_fn: PoseFn) -> None:
-        """A steady 90 Hz second, arm, and follow until ACTIVE."""
+    def arm(self, pose_fn: PoseFn, arrival_offset_ns: Callable[[], int] = lambda: 0) -> None:
+        """A steady 90 Hz second, arm, and follow until ACTIVE (each arrival that much after its
+        place on the 90 Hz grid)."""
         start = self.now
-        self.run([start + round(k * 1e9 / 90) for k in range(1, 10)], pose_fn, start + 100 * MS)
+        self.run([start + round(k * 1e9 / 90) + arrival_offset_ns() for k in range(1, 10)], pose_fn, start + 100 * MS)
         assert self.safety.arm(self.now) is None
         t = self.now
         deadline = t + 20_000 * MS
         while self.safety.mode is not Mode.ACTIVE and t < deadline:
-            self.run([t + round(k * 1e9 / 90) for k in range(1, 91)], pose_fn, t + 1000 * MS)
+            self.run([t + round(k * 1e9 / 90) + arrival_offset_ns() for k in range(1, 91)], pose_fn, t + 1000 * MS)
             t = self.now
         assert self.safety.mode is Mode.ACTIVE

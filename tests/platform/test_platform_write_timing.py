@@ -17,7 +17,7 @@ from collections.abc import Callable
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivesim.services.platform.core import PHASE_MARGIN_NS, PHASE_STEP_NS, Mode, SafetyConfig
+from drivesim.services.platform.core import PHASE_MARGIN_NS, PHASE_STEP_NS, PHASE_WINDOW, Mode, SafetyConfig
 from drivesim.services.platform.envelope import EnvelopeLimits, EnvelopeRegion
 from drivesim.services.platform.kinematics import SeatPose
 from tests.platform.platform_sim import MS, Drive, real_time_violations
@@ -50,40 +50,39 @@ def test_at_90_hz_every_command_is_written_within_half_a_frame_of_its_arrival() 
         assert first - a <= PERIOD_NS + PHASE_STEP_NS, (first - a) / 1e6
 
 
-@settings(max_examples=12, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(
     offset_ms=st.floats(0.0, 11.0),
-    shift_ms=st.floats(-5.0, 5.0),
     jitter_ms=st.floats(0.0, 4.5),
+    drift_ppm=st.floats(-100.0, 100.0),
     seed=st.integers(0, 2**16),
 )
-def test_at_90_hz_the_grid_locks_just_after_the_arrivals(
-    offset_ms: float, shift_ms: float, jitter_ms: float, seed: int
+def test_at_90_hz_the_grid_starts_just_after_the_arrivals_and_follows_their_drift(
+    offset_ms: float, jitter_ms: float, drift_ppm: float, seed: int
 ) -> None:
-    # Two slots per command: the grid's phase is locked modulo one slot, just after nearly all
-    # arrivals, so a command waits for its slot about the margin, not up to half a frame; and it
-    # locks again when the stream's phase moves (a switch to another cueing instance).
+    # Two slots per command: the grid's phase is set modulo one slot when frames start going
+    # out, just after nearly all arrivals, so a command waits for its slot about the margin, not
+    # up to half a frame; and it follows a stream whose clock runs apart from ours (another host).
     rng = random.Random(seed)
+
+    def late_ns() -> int:
+        return round((offset_ms + rng.uniform(0.0, jitter_ms)) * MS)
+
     d = Drive()
-    d.arm(sway)
-
-    def stream(start_ns: int, offset: float, seconds: int) -> list[int]:
-        return [
-            start_ns + round(k * 1e9 / 90 + (offset + rng.uniform(0.0, jitter_ms)) * MS) for k in range(1, 90 * seconds)
-        ]
-
-    for offset in (offset_ms, offset_ms + shift_ms):
-        start = d.now
-        # Re-locked once the old phase has left the window (PHASE_WINDOW arrivals) and the
-        # steering has moved the grid (PHASE_STEP_NS a slot).
-        d.run(stream(start, offset, 6), sway, start + 6000 * MS)
-        settled = [s for s in d.steps if s[0] >= start + 3500 * MS]
-        writes = [t for t, _cmd, _mode, wrote in settled if wrote]
-        came = [t for t, cmd, _mode, _wrote in settled if cmd]
-        assert all(s[2] is Mode.ACTIVE for s in settled)
-        waits = [next(t for t in writes if t >= a) - a for a in came[:-1]]
-        bound = jitter_ms * MS + PHASE_MARGIN_NS + 3 * PHASE_STEP_NS
-        assert max(waits) <= bound, f"waited up to {max(waits) / 1e6:.2f} ms (bound {bound / 1e6:.2f} ms)"
+    d.arm(sway, late_ns)
+    start = d.now
+    period_ns = 1e9 / 90 * (1 + drift_ppm * 1e-6)
+    d.run([start + round(k * period_ns) + late_ns() for k in range(1, 90 * 5)], sway, start + 5000 * MS)
+    steps = [s for s in d.steps if s[0] >= start]
+    writes = [t for t, _cmd, _mode, wrote in steps if wrote]
+    came = [t for t, cmd, _mode, _wrote in steps if cmd]
+    assert all(s[2] is Mode.ACTIVE for s in steps)
+    waits = [next(t for t in writes if t >= a) - a for a in came[:-1]]
+    # The margin, the window's own drift (its quantile leans on its oldest arrivals when the stream
+    # runs fast), the steering's lag (8 slots between looks), the largest arrival past the quantile.
+    window_drift_ns = abs(drift_ppm) * 1e-6 * PHASE_WINDOW * period_ns
+    bound = jitter_ms * MS + PHASE_MARGIN_NS + window_drift_ns + 16 * PHASE_STEP_NS + 50_000
+    assert max(waits) <= bound, f"waited up to {max(waits) / 1e6:.2f} ms (bound {bound / 1e6:.2f} ms)"
 
 
 # -- arrival patterns and motions ----------------------------------------------------------------
@@ -162,6 +161,27 @@ def test_the_limits_hold_in_real_time_for_any_arrival_pattern(gaps_ms: list[floa
     for a, b in itertools.pairwise(times):
         slots = round((b - a) / PERIOD_NS)
         assert slots >= 1 and abs((b - a) - slots * PERIOD_NS) <= slots * PHASE_STEP_NS, (a, b)
+    violations = real_time_violations(frames, CFG.limits, CFG.kinematics)
+    assert not violations, worst(violations)
+
+
+@settings(max_examples=10, deadline=None)
+@given(shift_ms=st.floats(0.5, 5.0) | st.floats(-5.0, -0.5), motion=motions())
+def test_while_the_grid_steers_to_a_new_phase_the_limits_hold_in_real_time(shift_ms: float, motion: PoseFn) -> None:
+    # The stream's phase jumps (a switch to a cueing instance on another host): the grid steers
+    # towards it slot by slot while the seat moves at its limits. Each shortened or lengthened
+    # slot changes the written motion in real time; the steps must stay too small to break a limit.
+    d = Drive()
+    d.arm(lambda _t: (0.0, 0.0, 0.0))
+    start = d.now
+    first = len(d.plant.frames)
+    shift_ns = round(shift_ms * MS)
+    # Four seconds: an earlier phase is followed once the old one has left the window (2.8 s).
+    d.run([start + round(k * 1e9 / 90) + shift_ns for k in range(1, 90 * 4)], motion, start + 4000 * MS)
+    frames = d.plant.frames[first - 3 :]
+    times = [t for t, _ in frames]
+    steered = sum(1 for a, b in itertools.pairwise(times) if b - a != PERIOD_NS)
+    assert steered > 50, f"the grid steered in only {steered} slots"
     violations = real_time_violations(frames, CFG.limits, CFG.kinematics)
     assert not violations, worst(violations)
 
