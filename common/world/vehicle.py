@@ -271,14 +271,6 @@ def _finite_clamped(value: float, lo: float, hi: float) -> float:
     return lo if value < lo else hi if value > hi else value
 
 
-def _smoothstep(t: float) -> float:
-    if t <= 0.0:
-        return 0.0
-    if t >= 1.0:
-        return 1.0
-    return t * t * (3.0 - 2.0 * t)
-
-
 class Vehicle:
     """Mutable vehicle state plus the integrator. Plain floats throughout (fast per step)."""
 
@@ -346,8 +338,7 @@ class Vehicle:
         heading0 = self.heading
         n = max(1, math.ceil(dt / p.max_substep - 1e-9))
         h = dt / n
-        for _ in range(n):
-            self._substep(h, grade)
+        self._integrate(n, h, grade)
         # Frame acceleration from the change of world velocity over the frame, expressed in the
         # mid-frame yaw axes: contains the centripetal term, so steady cornering gives v²/R.
         c1, s1 = math.cos(self.heading), math.sin(self.heading)
@@ -408,140 +399,226 @@ class Vehicle:
                 return g
         return len(p.gear_ratios)
 
-    def _engine_torque(self, rpm: float) -> float:
-        rpms, nms = self._curve_rpm, self._curve_nm
-        if rpm <= rpms[0]:
-            torque = nms[0]
-        elif rpm >= rpms[-1]:
-            torque = nms[-1]
-        else:
-            j = bisect.bisect_right(rpms, rpm) - 1
-            t = (rpm - rpms[j]) / (rpms[j + 1] - rpms[j])
-            torque = nms[j] + t * (nms[j + 1] - nms[j])
-        # Rev limiter: fade to zero over the last 300 rpm rather than cutting hard.
-        fade = (self.params.max_rpm - rpm) / 300.0
-        return torque * (0.0 if fade <= 0 else 1.0 if fade >= 1 else fade)
+    def _integrate(self, n: int, h: float, grade: float) -> None:
+        """``n`` substeps of ``h`` seconds: semi-implicit Euler of the single track and the drivetrain.
 
-    def _drive_force(self, h: float) -> float:
-        """Tractive force along body x (before the traction limit); also updates gear and rpm."""
-        p = self.params
-        thr = self.throttle
-        if self.gear == 0:
-            self.engine_rpm = p.idle_rpm + thr * (p.max_rpm - 0.05 * p.max_rpm - p.idle_rpm)
-            return 0.0
-        direction = 1.0 if self.gear > 0 else -1.0
-        self._time_in_gear += h
-        if self.gear > 0:
-            wheel_rpm = max(self.vx, 0.0) / p.wheel_radius * RPM_PER_RAD_S
-            in_gear = wheel_rpm * p.gear_ratios[self.gear - 1] * p.final_drive
-            if self._shift_timer <= 0.0 and self._time_in_gear >= p.min_time_in_gear:
-                if self.gear < len(p.gear_ratios) and in_gear > p.upshift_rpm(thr):
-                    self._start_shift(self.gear + 1)
-                elif self.gear > 1 and in_gear < p.downshift_rpm(thr):
-                    self._start_shift(self.gear - 1)
-        ratio = self._effective_ratio() * p.final_drive
-        turbine_rpm = abs(self.vx) / p.wheel_radius * RPM_PER_RAD_S * ratio
-        free_rpm = p.idle_rpm + thr * (p.converter_stall_rpm - p.idle_rpm)
-        self.engine_rpm = max(turbine_rpm, free_rpm)
-        speed_ratio = turbine_rpm / self.engine_rpm
-        gain = 1.0 + (p.converter_stall_torque_ratio - 1.0) * max(0.0, 1.0 - speed_ratio / p.converter_coupling_ratio)
-        engine_force = (
-            thr * self._engine_torque(self.engine_rpm) * gain * ratio * p.drivetrain_efficiency / p.wheel_radius
-        )
-        if self._shift_timer > 0.0:
-            self._shift_timer = max(0.0, self._shift_timer - h)
-        if direction < 0:
-            engine_force *= _finite_clamped(p.reverse_speed_max + self.vx, 0.0, 1.0)
-        if p.creep_mode == "constant":
-            creep = p.creep_force
-        else:
-            creep = p.creep_force * _finite_clamped(1.0 - direction * self.vx / p.creep_speed, 0.0, 1.5)
-        return direction * (engine_force + creep)
-
-    def _substep(self, h: float, grade: float) -> None:
+        The hot loop of the simulator (six substeps per 90 Hz frame), so it is written for
+        CPython: the parameters and the state are locals for the whole frame, what cannot change
+        within a frame (grade, steering, pedals) is computed once, and the drivetrain, tyre and
+        blend functions are written out in the loop instead of called. ``max``/``min`` of two
+        floats are written as the conditionals they are (``max(a, b)`` is ``b if b > a else a``,
+        also for ties and NaN), and every expression keeps the order of its operations, so the
+        states are bit for bit what the step-by-step model gave (tests/replay holds them).
+        """
         p = self.params
         m = p.mass
-        cos_t = 1.0 / math.sqrt(1.0 + grade * grade)
-        sin_t = grade * cos_t
-        vx, vy, r = self.vx, self.vy, self.yaw_rate
-        delta = self.steer_angle
         lf, lr = p.cg_to_front, p.cg_to_rear
         wb = lf + lr
-
-        # Axle loads with longitudinal load transfer (last substep's acceleration).
-        weight_n = m * GRAVITY * cos_t
-        fz_front = max(0.1 * weight_n, (weight_n * lr - m * self._long_accel * p.cg_height) / wb)
-        fz_rear = max(0.1 * weight_n, weight_n - fz_front)
-
-        drive = self._drive_force(h)
-        drive_limit = p.tyre_mu * fz_front  # front-wheel drive
-        drive = max(-drive_limit, min(drive_limit, drive))
-        brake_force = min(self.brake * m * p.max_brake_decel, p.tyre_mu * weight_n)
-        roll_force = (p.rolling_resistance + p.rolling_resistance_v2 * vx * vx) * weight_n
-        aero = self._drag_k * vx * abs(vx)
-        gear_ratio = self._effective_ratio()
-        m_eq = m * (1.0 + p.rotating_mass_factor + 0.0025 * gear_ratio * gear_ratio)
-
-        # Dynamic single track, weighted in only above walking speed.
-        w = _smoothstep((vx - p.blend_speed_low) / (p.blend_speed_high - p.blend_speed_low))
-        fy_front = fy_rear = 0.0
-        if w > 0.0:
-            vx_eff = max(vx, 0.5)
-            alpha_f = math.atan2(vy + lf * r, vx_eff) - delta
-            alpha_r = math.atan2(vy - lr * r, vx_eff)
-            fx_front = max(abs(drive), p.brake_front_share * brake_force)
-            fx_rear = (1.0 - p.brake_front_share) * brake_force
-            fy_front = -self._tyre(alpha_f, fz_front, fx_front, p.tyre_b_front)
-            fy_rear = -self._tyre(alpha_r, fz_rear, fx_rear, p.tyre_b_rear)
-            cos_d, sin_d = math.cos(delta), math.sin(delta)
-            vy_dot_dyn = (fy_front * cos_d + fy_rear) / m - r * vx
-            r_dot_dyn = (lf * fy_front * cos_d - lr * fy_rear) / p.yaw_inertia
-            long_coupling = w * (m_eq * r * vy - fy_front * sin_d)
-        else:
-            vy_dot_dyn = r_dot_dyn = long_coupling = 0.0
-        tan_d = math.tan(delta)
-        r_kin = vx * tan_d / wb
-        vy_kin = r_kin * lr
+        cg_height = p.cg_height
+        wheel_radius = p.wheel_radius
+        final_drive = p.final_drive
+        ratios = p.gear_ratios
+        top_gear = len(ratios)
+        reverse_ratio = p.reverse_ratio
+        idle_rpm, max_rpm = p.idle_rpm, p.max_rpm
+        neutral_span = p.max_rpm - 0.05 * p.max_rpm - p.idle_rpm
+        stall_span = p.converter_stall_rpm - idle_rpm
+        gain_span = p.converter_stall_torque_ratio - 1.0
+        coupling = p.converter_coupling_ratio
+        efficiency = p.drivetrain_efficiency
+        up_light, up_span = p.upshift_rpm_light, p.upshift_rpm_full - p.upshift_rpm_light
+        down_light, down_span = p.downshift_rpm_light, p.downshift_rpm_full - p.downshift_rpm_light
+        min_time_in_gear = p.min_time_in_gear
+        shift_time = p.shift_time
+        reverse_speed_max = p.reverse_speed_max
+        constant_creep = p.creep_mode == "constant"
+        creep_force, creep_speed = p.creep_force, p.creep_speed
+        curve_rpm, curve_nm = self._curve_rpm, self._curve_nm
+        rpm_lo, rpm_hi = curve_rpm[0], curve_rpm[-1]
+        mu = p.tyre_mu
+        b_front, b_rear, tyre_c, tyre_e = p.tyre_b_front, p.tyre_b_rear, p.tyre_c, p.tyre_e
+        rr, rr_v2 = p.rolling_resistance, p.rolling_resistance_v2
+        drag_k = self._drag_k
+        mass_factor = 1.0 + p.rotating_mass_factor
+        blend_low, blend_span = p.blend_speed_low, p.blend_speed_high - p.blend_speed_low
+        iz = p.yaw_inertia
         tau = p.kinematic_time_constant
-        vy_dot = w * vy_dot_dyn + (1.0 - w) * (vy_kin - vy) / tau
-        r_dot = w * r_dot_dyn + (1.0 - w) * (r_kin - r) / tau
+        rear_brake_share = 1.0 - p.brake_front_share
+        cos, sin, atan, atan2, sqrt, copysign = math.cos, math.sin, math.atan, math.atan2, math.sqrt, math.copysign
+        two_pi = 2.0 * math.pi
 
-        # Longitudinal with Coulomb friction (rolling resistance + brakes) so a stopped car stays put.
-        active = drive - aero - m * GRAVITY * sin_t + long_coupling
-        friction = roll_force + brake_force
-        if vx == 0.0:
-            vx_new = 0.0 if abs(active) <= friction else h * (active - math.copysign(friction, active)) / m_eq
-        else:
-            vx_new = vx + h * (active - math.copysign(friction, vx)) / m_eq
-            if (vx_new > 0.0) != (vx > 0.0) and abs(active) <= friction:
-                vx_new = 0.0  # came to rest within the substep
-        self._long_accel = (vx_new - vx) / h - r * vy
+        # Constant over the frame: the road's grade, the steering and the pedals.
+        cos_t = 1.0 / math.sqrt(1.0 + grade * grade)
+        sin_t = grade * cos_t
+        m_g = m * GRAVITY
+        weight_n = m_g * cos_t
+        min_axle_load = 0.1 * weight_n
+        slope_force = m_g * sin_t
+        delta = self.steer_angle
+        cos_d, sin_d, tan_d = math.cos(delta), math.sin(delta), math.tan(delta)
+        thr = self.throttle
+        brake_force = self.brake * m * p.max_brake_decel
+        brake_cap = mu * weight_n
+        if brake_cap < brake_force:
+            brake_force = brake_cap
+        front_brake = p.brake_front_share * brake_force
+        rear_brake = rear_brake_share * brake_force
+        free_rpm = idle_rpm + thr * stall_span
+        up_rpm = up_light + thr * up_span
+        down_rpm = down_light + thr * down_span
 
-        vy_new = vy + h * vy_dot
-        r_new = r + h * r_dot
-        if vx_new == 0.0 and w == 0.0:
-            # At rest the kinematic targets are zero; snap tiny residues so a parked car is exactly still.
-            if abs(vy_new) < 1e-9:
-                vy_new = 0.0
-            if abs(r_new) < 1e-9:
-                r_new = 0.0
-        self.vx, self.vy, self.yaw_rate = vx_new, vy_new, r_new
-        heading = self.heading + h * r_new
-        c, s = math.cos(heading), math.sin(heading)
-        self.x += h * (vx_new * c - vy_new * s)
-        self.y += h * (vx_new * s + vy_new * c)
-        # Keep heading bounded for long runs without changing its meaning.
-        if heading > math.pi:
-            heading -= 2.0 * math.pi
-        elif heading < -math.pi:
-            heading += 2.0 * math.pi
-        self.heading = heading
+        vx, vy, r = self.vx, self.vy, self.yaw_rate
+        x, y, heading = self.x, self.y, self.heading
+        gear = self.gear
+        engine_rpm = self.engine_rpm
+        long_accel = self._long_accel
+        shift_timer, shift_from, time_in_gear = self._shift_timer, self._shift_from, self._time_in_gear
 
-    def _tyre(self, alpha: float, fz: float, fx: float, b: float) -> float:
-        """Magic Formula lateral force magnitude-signed like alpha (positive alpha → positive value)."""
-        p = self.params
-        peak = p.tyre_mu * fz
-        # Friction ellipse: what the longitudinal force leaves for cornering (never below 10 %).
-        d = math.sqrt(max(peak * peak - fx * fx, 0.01 * peak * peak))
-        ba = b * alpha
-        return d * math.sin(p.tyre_c * math.atan(ba - p.tyre_e * (ba - math.atan(ba))))
+        for _ in range(n):
+            # Axle loads with longitudinal load transfer (last substep's acceleration).
+            fz_front = (weight_n * lr - m * long_accel * cg_height) / wb
+            if not fz_front > min_axle_load:
+                fz_front = min_axle_load
+            fz_rear = weight_n - fz_front
+            if not fz_rear > min_axle_load:
+                fz_rear = min_axle_load
+
+            # The drive force along body x (before the traction limit); gear and rpm on the way.
+            if gear == 0:
+                engine_rpm = idle_rpm + thr * neutral_span
+                drive = 0.0
+            else:
+                direction = 1.0 if gear > 0 else -1.0
+                time_in_gear += h
+                if gear > 0:
+                    wheel_rpm = (0.0 if vx < 0.0 else vx) / wheel_radius * RPM_PER_RAD_S
+                    in_gear = wheel_rpm * ratios[gear - 1] * final_drive
+                    if shift_timer <= 0.0 and time_in_gear >= min_time_in_gear:
+                        shift_to = 0
+                        if gear < top_gear and in_gear > up_rpm:
+                            shift_to = gear + 1
+                        elif gear > 1 and in_gear < down_rpm:
+                            shift_to = gear - 1
+                        if shift_to:
+                            # From the ratio in effect now: no shift is in progress, so the gear's.
+                            shift_from = ratios[gear - 1]
+                            gear = shift_to
+                            shift_timer = shift_time
+                            time_in_gear = 0.0
+                if gear <= 0:
+                    eff_ratio = reverse_ratio
+                else:
+                    eff_ratio = ratios[gear - 1]
+                    if shift_timer > 0.0 and shift_from > 0.0:
+                        w_shift = 0.5 * (1.0 - cos(math.pi * (1.0 - shift_timer / shift_time)))
+                        eff_ratio = shift_from + w_shift * (eff_ratio - shift_from)
+                ratio = eff_ratio * final_drive
+                turbine_rpm = abs(vx) / wheel_radius * RPM_PER_RAD_S * ratio
+                engine_rpm = free_rpm if free_rpm > turbine_rpm else turbine_rpm
+                speed_ratio = turbine_rpm / engine_rpm
+                slip = 1.0 - speed_ratio / coupling
+                gain = 1.0 + gain_span * (slip if slip > 0.0 else 0.0)
+                # Engine torque from the curve, faded to zero over the last 300 rpm (rev limiter).
+                if engine_rpm <= rpm_lo:
+                    torque = curve_nm[0]
+                elif engine_rpm >= rpm_hi:
+                    torque = curve_nm[-1]
+                else:
+                    j = bisect.bisect_right(curve_rpm, engine_rpm) - 1
+                    t = (engine_rpm - curve_rpm[j]) / (curve_rpm[j + 1] - curve_rpm[j])
+                    torque = curve_nm[j] + t * (curve_nm[j + 1] - curve_nm[j])
+                fade = (max_rpm - engine_rpm) / 300.0
+                torque = torque * (0.0 if fade <= 0 else 1.0 if fade >= 1 else fade)
+                engine_force = thr * torque * gain * ratio * efficiency / wheel_radius
+                if shift_timer > 0.0:
+                    shift_timer -= h
+                    shift_timer = shift_timer if shift_timer > 0.0 else 0.0
+                if direction < 0:
+                    engine_force *= _finite_clamped(reverse_speed_max + vx, 0.0, 1.0)
+                if constant_creep:
+                    creep = creep_force
+                else:
+                    creep = creep_force * _finite_clamped(1.0 - direction * vx / creep_speed, 0.0, 1.5)
+                drive = direction * (engine_force + creep)
+
+            drive_limit = mu * fz_front  # front-wheel drive
+            drive = drive if drive < drive_limit else drive_limit
+            drive = drive if drive > -drive_limit else -drive_limit
+            roll_force = (rr + rr_v2 * vx * vx) * weight_n
+            aero = drag_k * vx * abs(vx)
+            if gear <= 0:
+                gear_ratio = reverse_ratio
+            else:
+                gear_ratio = ratios[gear - 1]
+                if shift_timer > 0.0 and shift_from > 0.0:
+                    w_shift = 0.5 * (1.0 - cos(math.pi * (1.0 - shift_timer / shift_time)))
+                    gear_ratio = shift_from + w_shift * (gear_ratio - shift_from)
+            m_eq = m * (mass_factor + 0.0025 * gear_ratio * gear_ratio)
+
+            # Dynamic single track, weighted in only above walking speed (smoothstep in speed).
+            w = (vx - blend_low) / blend_span
+            w = 0.0 if w <= 0.0 else 1.0 if w >= 1.0 else w * w * (3.0 - 2.0 * w)
+            if w > 0.0:
+                vx_eff = 0.5 if vx < 0.5 else vx
+                alpha_f = atan2(vy + lf * r, vx_eff) - delta
+                alpha_r = atan2(vy - lr * r, vx_eff)
+                fx_front = abs(drive)
+                if front_brake > fx_front:
+                    fx_front = front_brake
+                # Magic Formula per axle; the friction ellipse leaves at least 10 % for cornering.
+                peak = mu * fz_front
+                d = peak * peak - fx_front * fx_front
+                floor = 0.01 * peak * peak
+                ba = b_front * alpha_f
+                fy_front = -(sqrt(floor if floor > d else d) * sin(tyre_c * atan(ba - tyre_e * (ba - atan(ba)))))
+                peak = mu * fz_rear
+                d = peak * peak - rear_brake * rear_brake
+                floor = 0.01 * peak * peak
+                ba = b_rear * alpha_r
+                fy_rear = -(sqrt(floor if floor > d else d) * sin(tyre_c * atan(ba - tyre_e * (ba - atan(ba)))))
+                vy_dot_dyn = (fy_front * cos_d + fy_rear) / m - r * vx
+                r_dot_dyn = (lf * fy_front * cos_d - lr * fy_rear) / iz
+                long_coupling = w * (m_eq * r * vy - fy_front * sin_d)
+            else:
+                vy_dot_dyn = r_dot_dyn = long_coupling = 0.0
+            r_kin = vx * tan_d / wb
+            vy_kin = r_kin * lr
+            vy_dot = w * vy_dot_dyn + (1.0 - w) * (vy_kin - vy) / tau
+            r_dot = w * r_dot_dyn + (1.0 - w) * (r_kin - r) / tau
+
+            # Longitudinal with Coulomb friction (rolling resistance + brakes) so a stopped car stays put.
+            active = drive - aero - slope_force + long_coupling
+            friction = roll_force + brake_force
+            if vx == 0.0:
+                vx_new = 0.0 if abs(active) <= friction else h * (active - copysign(friction, active)) / m_eq
+            else:
+                vx_new = vx + h * (active - copysign(friction, vx)) / m_eq
+                if (vx_new > 0.0) != (vx > 0.0) and abs(active) <= friction:
+                    vx_new = 0.0  # came to rest within the substep
+            long_accel = (vx_new - vx) / h - r * vy
+
+            vy_new = vy + h * vy_dot
+            r_new = r + h * r_dot
+            if vx_new == 0.0 and w == 0.0:
+                # At rest the kinematic targets are zero; snap tiny residues so a parked car is exactly still.
+                if abs(vy_new) < 1e-9:
+                    vy_new = 0.0
+                if abs(r_new) < 1e-9:
+                    r_new = 0.0
+            vx, vy, r = vx_new, vy_new, r_new
+            heading = heading + h * r_new
+            c, s = cos(heading), sin(heading)
+            x += h * (vx_new * c - vy_new * s)
+            y += h * (vx_new * s + vy_new * c)
+            # Keep heading bounded for long runs without changing its meaning.
+            if heading > math.pi:
+                heading -= two_pi
+            elif heading < -math.pi:
+                heading += two_pi
+
+        self.vx, self.vy, self.yaw_rate = vx, vy, r
+        self.x, self.y, self.heading = x, y, heading
+        self.gear = gear
+        self.engine_rpm = engine_rpm
+        self._long_accel = long_accel
+        self._shift_timer, self._shift_from, self._time_in_gear = shift_timer, shift_from, time_in_gear
