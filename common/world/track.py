@@ -380,31 +380,37 @@ class Track:
 
     def at(self, s: float) -> CentrelinePoint:
         """Centreline at distance ``s`` (wrapped onto the lap)."""
+        return CentrelinePoint(*self._at(s))
+
+    def _at(self, s: float) -> tuple[float, float, float, float, float, float, float]:
+        """:meth:`at` as a plain tuple (s, x, y, z, heading, grade, curvature): the projection's
+        Newton steps call it several times a frame, and building the frozen point cost more
+        than the arithmetic."""
         s = s % self.length
         ds = self.sample_spacing
         i = min(int(s / ds), self._n - 1)
         u = s - i * ds
-        k0 = self._ks[i]
-        dk = (self._ks[i + 1] - k0) / ds
-        h0 = self._hs[i]
-        heading = h0 + k0 * u + dk * u * u / 2
+        ks, hs, gs = self._ks, self._hs, self._gs
+        k0 = ks[i]
+        dk = (ks[i + 1] - k0) / ds
+        h0 = hs[i]
         chord_heading = h0 + k0 * u / 2 + dk * u * u / 6
-        g0 = self._gs[i]
-        dg = (self._gs[i + 1] - g0) / ds
-        return CentrelinePoint(
-            s=s,
-            x=self._xs[i] + u * math.cos(chord_heading),
-            y=self._ys[i] + u * math.sin(chord_heading),
-            z=self._zs[i] + g0 * u + dg * u * u / 2,
-            heading=heading,
-            grade=g0 + dg * u,
-            curvature=k0 + dk * u,
+        g0 = gs[i]
+        dg = (gs[i + 1] - g0) / ds
+        return (
+            s,
+            self._xs[i] + u * math.cos(chord_heading),
+            self._ys[i] + u * math.sin(chord_heading),
+            self._zs[i] + g0 * u + dg * u * u / 2,
+            h0 + k0 * u + dk * u * u / 2,
+            g0 + dg * u,
+            k0 + dk * u,
         )
 
     def point(self, s: float, lateral_offset: float) -> tuple[float, float]:
         """World (x, y) at distance ``s`` and a lateral offset (positive left)."""
-        c = self.at(s)
-        return c.x - lateral_offset * math.sin(c.heading), c.y + lateral_offset * math.cos(c.heading)
+        _, x, y, _, heading, _, _ = self._at(s)
+        return x - lateral_offset * math.sin(heading), y + lateral_offset * math.cos(heading)
 
     def lane_centre_offset(self, lane: int) -> float:
         """Lateral offset of a lane's centre; lane 0 is the left lane."""
@@ -425,33 +431,35 @@ class Track:
     def project(self, x: float, y: float, hint_s: float | None = None) -> RoadPosition:
         """Road coordinates of a world position. ``hint_s`` (e.g. last frame's s) makes it local."""
         s = self.nearest_s(x, y) if hint_s is None else hint_s % self.length
-        c = self.at(s)
+        cs, cx, cy, cz, c_heading, c_grade, c_kappa = self._at(s)
+        cos, sin = math.cos, math.sin
         for attempt in range(2):
             for _ in range(8):
-                ch, sh = math.cos(c.heading), math.sin(c.heading)
-                dx, dy = x - c.x, y - c.y
+                ch, sh = cos(c_heading), sin(c_heading)
+                dx, dy = x - cx, y - cy
                 along = dx * ch + dy * sh
                 lateral = -dx * sh + dy * ch
                 if abs(along) < 1e-7:
                     break
                 # Newton on (p - c(s))·t(s) = 0; d/ds = -(1 - κ·e).
-                denom = max(1.0 - c.curvature * lateral, 0.2)
-                c = self.at(c.s + along / denom)
+                denom = max(1.0 - c_kappa * lateral, 0.2)
+                cs, cx, cy, cz, c_heading, c_grade, c_kappa = self._at(cs + along / denom)
             if abs(along) < 1e-3 or attempt == 1:
                 break
-            c = self.at(self.nearest_s(x, y))  # the hint was too far off: search globally
-        ch, sh = math.cos(c.heading), math.sin(c.heading)
-        lateral = -(x - c.x) * sh + (y - c.y) * ch
-        scale = max(1.0 - c.curvature * lateral, 0.2)
+            # The hint was too far off: search globally.
+            cs, cx, cy, cz, c_heading, c_grade, c_kappa = self._at(self.nearest_s(x, y))
+        ch, sh = cos(c_heading), sin(c_heading)
+        lateral = -(x - cx) * sh + (y - cy) * ch
+        scale = max(1.0 - c_kappa * lateral, 0.2)
         return RoadPosition(
-            s=c.s,
+            s=cs,
             lateral_offset=lateral,
             lane=self.lane_of(lateral),
             on_road=self.paved_right <= lateral <= self.paved_left,
-            z=c.z,
-            grade=c.grade / scale,
-            heading=c.heading,
-            curvature=c.curvature,
+            z=cz,
+            grade=c_grade / scale,
+            heading=c_heading,
+            curvature=c_kappa,
         )
 
 
