@@ -198,14 +198,16 @@ class Recorder:
         self.file = f
         self._channels = {}
 
-    def write(self, key: str, msg: Message) -> None:
-        if self.file is None:
+    def write(self, key: str, msg: Message, log_ns: int) -> None:
+        """Record ``msg`` on ``key``, logged at ``log_ns`` (the simulated wall clock now)."""
+        file = self.file
+        if file is None:
             return
         ch = self._channels.get(key)
         if ch is None:
-            ch = self.file.channel(key, wire_encoding(type(msg)), topic(topic_name(key)), RIG)
+            ch = file.channel(key, wire_encoding(type(msg)), topic(topic_name(key)), RIG)
             self._channels[key] = ch
-        self.file.add(ch, self.clock.wall_ns(), msg.stamp_ns, encode(msg))
+        file.add(ch, log_ns, msg.stamp_ns, encode(msg))
 
     def stop(self, reason: str) -> None:
         if self.file is None:
@@ -269,6 +271,7 @@ class SimulatedSession:
             core.clock = self.clock
         self.inbox = {id(c): Inbox() for c in self.cores}
         self.keys = {id(c): {n: _key(o.topic, o.values) for n, o in c.outputs().items()} for c in self.cores}
+        self._routes = self._wiring()
         self.seq: dict[str, int] = {}
         params = {f"{c.service}/{c.instance}": c.params.as_dict() for c in self.cores}
         self.recorder = Recorder(recordings_dir, self.clock, params)
@@ -284,23 +287,38 @@ class SimulatedSession:
 
     # --- wiring
 
+    def _wiring(self) -> dict[tuple[int, str], list[Callable[[Received[Any]], None]]]:
+        """Who receives each core's outputs, by (core, output name): what the bus would deliver."""
+        cueing, input_, physics, experiment = (
+            self.inbox[id(c)] for c in (self.cueing, self.input, self.physics, self.experiment)
+        )
+        return {
+            (id(self.physics), "state"): [
+                lambda item: cueing.put_latest("state", item),
+                lambda item: input_.put_latest("state", item),
+                lambda item: experiment.put_queued("vehicle", [item]),
+            ],
+            (id(self.physics), "events"): [lambda item: experiment.put_queued("events", [item])],
+            (id(self.input), "controls"): [lambda item: physics.put_latest("controls", item)],
+        }
+
     def _publish(self, core: Core, outputs: list[tuple[str, Message]]) -> None:
-        now = self.clock.now_ns()
+        if not outputs:
+            return
+        now, wall = self.clock.now_ns(), self.clock.wall_ns()  # the clock stands still meanwhile
+        keys, seq, routes, write = self.keys[id(core)], self.seq, self._routes, self.recorder.write
         for name, msg in outputs:
-            key = self.keys[id(core)][name]
-            msg.seq = self.seq.get(key, 0)
-            self.seq[key] = msg.seq + 1
-            msg.stamp_ns = self.clock.wall_ns()
-            self.recorder.write(key, msg)
-            item = Received(msg, key, now, msg.stamp_ns)
-            if core is self.physics and name == "state":
-                self.inbox[id(self.cueing)].put_latest("state", item)
-                self.inbox[id(self.input)].put_latest("state", item)
-                self.inbox[id(self.experiment)].put_queued("vehicle", [item])
-            elif core is self.physics and name == "events":
-                self.inbox[id(self.experiment)].put_queued("events", [item])
-            elif core is self.input and name == "controls":
-                self.inbox[id(self.physics)].put_latest("controls", item)
+            key = keys[name]
+            n = seq.get(key, 0)
+            msg.seq = n
+            seq[key] = n + 1
+            msg.stamp_ns = wall
+            write(key, msg, wall)
+            deliveries = routes.get((id(core), name))
+            if deliveries:
+                item = Received(msg, key, now, wall)
+                for deliver in deliveries:
+                    deliver(item)
 
     def _step(self, core: Core) -> None:
         inbox = self.inbox[id(core)]
