@@ -39,7 +39,9 @@ def pure_pursuit_steering(
     min_lookahead: float = 8.0,
 ) -> float:
     """Steering-wheel angle (rad) that steers the rear axle onto the lane centre ``lookahead`` ahead."""
-    lookahead = max(min_lookahead, lookahead_time * state.speed)
+    # Once a frame for the scripted driver: max/min of two floats are written out (same results).
+    lookahead = lookahead_time * state.speed
+    lookahead = lookahead if lookahead > min_lookahead else min_lookahead
     tx, ty = track.point(state.distance + lookahead, track.lane_centre_offset(lane))
     c, s = math.cos(state.heading), math.sin(state.heading)
     rear_x = state.x - params.cg_to_rear * c
@@ -47,10 +49,12 @@ def pure_pursuit_steering(
     dx, dy = tx - rear_x, ty - rear_y
     local_x = dx * c + dy * s
     local_y = -dx * s + dy * c
-    dist2 = max(local_x * local_x + local_y * local_y, 1.0)
+    dist2 = local_x * local_x + local_y * local_y
+    dist2 = 1.0 if dist2 < 1.0 else dist2
     road_wheel = math.atan(2.0 * params.wheelbase * local_y / dist2)
     limit = params.max_road_wheel_angle
-    return max(-limit, min(limit, road_wheel)) * params.steering_ratio
+    road_wheel = road_wheel if road_wheel < limit else limit
+    return (road_wheel if road_wheel > -limit else -limit) * params.steering_ratio
 
 
 def target_speed_ahead(
@@ -134,6 +138,9 @@ def follow_lane(
         target = target_speed_ahead(track, state.distance, state.speed, cruise_speed, max_lateral_accel)
     # Feed-forward of 0.2 roughly holds highway speed; the proportional term does the rest.
     u = 0.2 + speed_gain * (target - state.speed)
-    throttle = min(max(u, 0.0), 1.0)
-    brake = min(max(-0.5 * u, 0.0), 1.0)
+    throttle = 0.0 if u < 0.0 else u
+    throttle = 1.0 if throttle > 1.0 else throttle
+    brake = -0.5 * u
+    brake = 0.0 if brake < 0.0 else brake
+    brake = 1.0 if brake > 1.0 else brake
     return VehicleControls(steering_wheel_angle=steer, throttle=throttle, brake=brake, gear_selector="D")

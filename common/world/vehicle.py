@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import functools
 import itertools
 import math
 from collections.abc import Mapping
@@ -119,11 +120,12 @@ class VehicleParams:
     kinematic_time_constant: float = 0.03  # s, relaxation of vy and r in the kinematic model
     max_substep: float = 0.002  # s
 
-    @property
+    # Cached (the parameters are frozen): the lane follower reads both every frame.
+    @functools.cached_property
     def wheelbase(self) -> float:
         return self.cg_to_front + self.cg_to_rear
 
-    @property
+    @functools.cached_property
     def max_road_wheel_angle(self) -> float:
         return math.radians(self.steering_wheel_max_deg) / self.steering_ratio
 

@@ -23,6 +23,7 @@ jolt the driver feels). Its slope is never above 1, so it never makes a motion f
 
 from __future__ import annotations
 
+import functools
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -52,7 +53,9 @@ def clip(value: float, bound: float) -> float:
     """``value`` limited to ±``bound``; a non-finite value counts as 0 (no cue rather than NaN)."""
     if not math.isfinite(value):
         return 0.0
-    return max(-bound, min(bound, value))
+    # max(-bound, min(bound, value)) without the two calls (ten a frame): same result.
+    value = value if value < bound else bound
+    return value if value > -bound else -bound
 
 
 # ---------------------------------------------------------------- soft limits
@@ -99,18 +102,21 @@ class AxisLimit:
             return _inverse_side(y, self.hi, self.knee)
         return -_inverse_side(-y, -self.lo, self.knee)
 
-    @property
+    @functools.cached_property
     def raw_lo(self) -> float:
         """The most negative internal value worth holding (its output is 99 % into the headroom)."""
         return -_inverse_side(math.inf, -self.lo, self.knee)
 
-    @property
+    @functools.cached_property
     def raw_hi(self) -> float:
         return _inverse_side(math.inf, self.hi, self.knee)
 
     def bound(self, x: float) -> float:
-        """Keep an internal state within [raw_lo, raw_hi] (anti-windup)."""
-        return max(self.raw_lo, min(self.raw_hi, x))
+        """Keep an internal state within [raw_lo, raw_hi] (anti-windup); three times a frame, so
+        the bounds are computed once per limit and max/min written out (the same result)."""
+        hi, lo = self.raw_hi, self.raw_lo
+        x = x if x < hi else hi
+        return x if x > lo else lo
 
 
 @dataclass(frozen=True)
@@ -153,7 +159,8 @@ def approach_zero(value: float, dt: float, time_constant: float, max_rate: float
     a smooth return near centre that stays below a perception threshold far from it."""
     step = value * (1.0 - math.exp(-dt / time_constant))
     cap = max_rate * dt
-    return value - max(-cap, min(cap, step))
+    step = step if step < cap else cap  # max(-cap, min(cap, step)), written out (three a frame)
+    return value - (step if step > -cap else -cap)
 
 
 class FirstOrderHighPass:

@@ -103,8 +103,11 @@ class StudyCueing(CueingAlgorithm):
         """Unfiltered pitch and roll before the soft limit, rad."""
         if state is None:
             return 0.0, 0.0
+        return self._direct_of(_inputs(state))
+
+    def _direct_of(self, inputs: tuple[float, float, float, float, float]) -> tuple[float, float]:
         p = self.p
-        ax, local_lateral, centrifugal, _r, grade = _inputs(state)
+        ax, local_lateral, centrifugal, _r, grade = inputs
         pitch = p.pitch_gain * ax / GRAVITY + p.grade_gain * grade
         roll = (p.lateral_gain * local_lateral + p.centrifugal_gain * centrifugal) / GRAVITY
         return pitch, roll
@@ -121,13 +124,14 @@ class StudyCueing(CueingAlgorithm):
 
     def step(self, state: VehicleState, dt: float) -> Pose:
         p, lim = self.p, self.limits
-        pitch, roll = self._direct(state)
+        inputs = _inputs(state)
+        pitch, roll = self._direct_of(inputs)
         self._raw = (pitch, roll)
         blend_rate = math.radians(p.blend_rate_deg_s)
         self.pitch_offset = approach_zero(self.pitch_offset, dt, p.blend_s, blend_rate)
         self.roll_offset = approach_zero(self.roll_offset, dt, p.blend_s, blend_rate)
 
-        r = _inputs(state)[3]
+        r = inputs[3]
         yaw = self.yaw + self.yaw_highpass.step(p.yaw_gain * r, dt) * dt
         yaw = approach_zero(yaw, dt, p.yaw_centring_s, math.radians(p.yaw_centring_rate_deg_s))
         self.yaw = lim.yaw.bound(yaw)

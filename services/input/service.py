@@ -292,6 +292,15 @@ class InputService(Core):
     def _plausible(self, state: VehicleState) -> VehicleState:
         """``state`` with what the driver and the vibration read held to what a car can be:
         speeds and positions clamped, the heading and the distance along a lap wrapped."""
+        if (
+            0.0 <= state.speed <= MAX_SPEED
+            and -MAX_SPEED <= state.vx <= MAX_SPEED
+            and -MAX_POSITION <= state.x <= MAX_POSITION
+            and -MAX_POSITION <= state.y <= MAX_POSITION
+            and -math.pi <= state.heading <= math.pi
+            and (self.driver is None or 0.0 <= state.distance < self.driver.track.length)
+        ):
+            return state  # the checks below, at once: every frame of a drive takes this way
         clamped: dict[str, Any] = {}  # keyword arguments for replace(): float fields only
         for name, bound in (("speed", MAX_SPEED), ("vx", MAX_SPEED), ("x", MAX_POSITION), ("y", MAX_POSITION)):
             value = getattr(state, name)
