@@ -80,9 +80,10 @@ class CentrelinePoint:
     curvature: float
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class RoadPosition:
-    """A world position expressed in road coordinates."""
+    """A world position expressed in road coordinates. Read-only by convention, not frozen: the
+    physics projects the car every frame, and a frozen dataclass's construction costs 3x."""
 
     s: float
     lateral_offset: float  # m, positive left of the centreline

@@ -35,9 +35,13 @@ from drivesim.common.world.vehicle import GRAVITY, Vehicle, VehicleControls, Veh
 EVENT_KINDS = ("lap", "crash", "reset", "hold", "release")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class PhysicsState:
-    """The vehicle and its place on the track at the end of frame ``frame``. SI units, radians."""
+    """The vehicle and its place on the track at the end of frame ``frame``. SI units, radians.
+
+    Read-only by convention, not frozen: one is built every frame, and a frozen dataclass sets
+    each of its 32 fields through ``object.__setattr__`` (7 µs a state against 3 µs).
+    """
 
     frame: int
     sim_time: float
@@ -86,8 +90,8 @@ class PhysicsEvent:
     detail: dict[str, Any] = field(default_factory=dict)
 
 
-@dataclass(frozen=True, slots=True)
-class StepResult:
+@dataclass(slots=True)
+class StepResult:  # not frozen, as PhysicsState
     state: PhysicsState
     events: list[PhysicsEvent]
 
