@@ -256,9 +256,10 @@ class VehicleParams:
         return cls(**values)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class VehicleControls:
-    """Driver inputs for one step."""
+    """Driver inputs for one step. Read-only by convention, not frozen: two are built a frame
+    (the lane follower's, the physics service's), and a frozen dataclass's construction costs 3x."""
 
     steering_wheel_angle: float = 0.0  # rad, positive = left (counter-clockwise), ±450° usable
     throttle: float = 0.0  # 0..1
@@ -447,6 +448,7 @@ class Vehicle:
         tau = p.kinematic_time_constant
         rear_brake_share = 1.0 - p.brake_front_share
         cos, sin, atan, atan2, sqrt, copysign = math.cos, math.sin, math.atan, math.atan2, math.sqrt, math.copysign
+        isfinite = math.isfinite
         two_pi = 2.0 * math.pi
 
         # Constant over the frame: the road's grade, the steering and the pedals.
@@ -540,7 +542,12 @@ class Vehicle:
                 if constant_creep:
                     creep = creep_force
                 else:
-                    creep = creep_force * _finite_clamped(1.0 - direction * vx / creep_speed, 0.0, 1.5)
+                    # _finite_clamped(·, 0.0, 1.5) written out.
+                    fade_in = 1.0 - direction * vx / creep_speed
+                    if not isfinite(fade_in):
+                        fade_in = 0.0
+                    fade_in = 0.0 if fade_in < 0.0 else 1.5 if fade_in > 1.5 else fade_in
+                    creep = creep_force * fade_in
                 drive = direction * (engine_force + creep)
 
             drive_limit = mu * fz_front  # front-wheel drive

@@ -34,8 +34,8 @@ class DriverStyle:
     seed: int = 1
 
 
-@dataclass(frozen=True)
-class DriverCommand:
+@dataclass(slots=True)
+class DriverCommand:  # read-only by convention; one a frame, and a frozen one costs 3x to build
     steering_wheel_angle: float  # rad, positive = left
     throttle: float
     brake: float
