@@ -283,6 +283,7 @@ class SimulatedSession:
         self._next_answer_ns = 0
         self._protocol = protocol
         self._results: list[CallResult] = []
+        self._wake_ns: int | None = None  # the experiment's next_wakeup_ns, kept by _after_experiment
         self.done = False
 
     # --- wiring
@@ -342,6 +343,9 @@ class SimulatedSession:
     def _after_experiment(self, outputs: list[tuple[str, Message]]) -> None:
         self._publish(self.experiment, outputs + self.experiment.take_outputs())
         self._carry_out(self.experiment.take_calls())
+        # Its wake-up time depends on its own state only, which nothing but its step, control and
+        # open_session change, and each is followed by this: asked once here, not every frame.
+        self._wake_ns = self.experiment.next_wakeup_ns(self.clock.now_ns())
 
     # --- running
 
@@ -363,7 +367,7 @@ class SimulatedSession:
         self._step(self.cueing)
         self._step(self.input)  # its controls drive the next frame
         inbox = self.inbox[id(self.experiment)]
-        wake = self.experiment.next_wakeup_ns(now)
+        wake = self._wake_ns
         if inbox.queued("events") or self._results or (wake is not None and wake <= now):
             inbox.put_call_results(self._results)
             self._results = []
