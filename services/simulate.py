@@ -271,7 +271,11 @@ class SimulatedSession:
             core.clock = self.clock
         self.inbox = {id(c): Inbox() for c in self.cores}
         self.keys = {id(c): {n: _key(o.topic, o.values) for n, o in c.outputs().items()} for c in self.cores}
-        self._routes = self._wiring()
+        routes = self._wiring()
+        # Per core, per output name: its key and who receives it (one lookup per message).
+        self._outlets = {
+            id(c): {n: (key, routes.get((id(c), n), [])) for n, key in self.keys[id(c)].items()} for c in self.cores
+        }
         self.seq: dict[str, int] = {}
         params = {f"{c.service}/{c.instance}": c.params.as_dict() for c in self.cores}
         self.recorder = Recorder(recordings_dir, self.clock, params)
@@ -307,15 +311,14 @@ class SimulatedSession:
         if not outputs:
             return
         now, wall = self.clock.now_ns(), self.clock.wall_ns()  # the clock stands still meanwhile
-        keys, seq, routes, write = self.keys[id(core)], self.seq, self._routes, self.recorder.write
+        outlets, seq, write = self._outlets[id(core)], self.seq, self.recorder.write
         for name, msg in outputs:
-            key = keys[name]
+            key, deliveries = outlets[name]
             n = seq.get(key, 0)
             msg.seq = n
             seq[key] = n + 1
             msg.stamp_ns = wall
             write(key, msg, wall)
-            deliveries = routes.get((id(core), name))
             if deliveries:
                 item = Received(msg, key, now, wall)
                 for deliver in deliveries:
