@@ -3,7 +3,9 @@ gate → clamp → limit chain, the write grid, feedback monitoring.
 
 No bus, no clock, no port: the shell injects time (``now_ns``, monotonic nanoseconds), commands,
 operator requests and serial bytes, and writes the returned bytes to the port. The shell must call
-:meth:`SafetyController.step` at ≥ 200 Hz even when no command arrives (the watchdog runs on ticks).
+:meth:`SafetyController.step` at ≥ 200 Hz even when no command arrives (the watchdog runs on ticks);
+while frames go out it may step at the write slots instead (:meth:`next_write_ns`, where the
+watchdog is judged one slot ahead), as long as no two steps are more than 6.25 ms apart.
 
 Safety notes that no software can change:
 

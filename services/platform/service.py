@@ -10,7 +10,8 @@
 This shell owns what they must not touch: the bus inputs and outputs, the serial link and the
 port claim (injected, so replay and tests hand in their own), the clock (the runtime's, injected:
 no ``time`` call here), the local e-stop signal handler (injected: which signal, or none) and the
-schedule of its own ticks (one :class:`~drivesim.common.clock.RateKeeper`).
+schedule of its own ticks (one :class:`~drivesim.common.clock.RateKeeper`; while the write grid
+runs, the slots' steps do the own ticks' work, see ``OWN_TICK_SLACK``).
 
 Each command's source stamp (the sender's wall clock, ``stamp_ns``) is mapped onto this
 process's monotonic clock at arrival, so the gate refuses commands stamped more than
@@ -92,6 +93,14 @@ OPEN_WARNING = (
 # Commands waiting in Zenoh's ring between two takes (≤ one slot, 5.6 ms at 90 Hz): 256 is a
 # rate of 46 000/s before the oldest are dropped, and bounds what a flood can make it hold.
 COMMAND_QUEUE = 256
+# While frames go out on the write grid, an own tick is left to the next write slot's step when
+# that slot is due within this share of a tick period after the tick: a slot's step does all an
+# own tick does (watchdog, feedback poll and read, e-stop, link, heartbeat), and the own ticks
+# then count from each step that did. At 90 Hz (slots 5.6 ms apart, ticks 5 ms) the loop wakes
+# once a slot instead of for both unaligned grids (~370 wake-ups a second, 180 with this); the
+# steps stay at most 1.25 tick periods apart (6.25 ms at 200 Hz) while the grid runs. The
+# watchdog is judged one slot ahead at the slots themselves (core), so this moves no park frame.
+OWN_TICK_SLACK = 0.25
 _FOLLOWING = (Mode.SOFT_START, Mode.ACTIVE)
 # What an operator reads after "arm refused: ...": the cause and what to do.
 REFUSAL_HELP = {
@@ -245,6 +254,8 @@ class PlatformService(Core):
         # not push the next one back (the grid starts at start()).
         self._ticks = RateKeeper(p.tick_hz, clock=None)
         self._next_tick = 0
+        self._tick_slack_ns = round(OWN_TICK_SLACK * self._ticks.period_ns)
+        self._ticks_on_slots = False  # the own ticks count from the last step (the write grid runs)
         # A state goes out with every step that takes a command or writes the platform's own
         # motion, and at least this often otherwise (a timeout since the last one, not a schedule).
         self._state_period_ns = round(1e9 / p.state_rate_hz)
@@ -342,6 +353,7 @@ class PlatformService(Core):
             self._try_open(now_ns)
         self._ticks = RateKeeper(self.p.tick_hz, clock=None, start_ns=now_ns)
         self._next_tick = now_ns
+        self._ticks_on_slots = False
         return self._drain_transitions(safety.step(now_ns, None))
 
     def _try_open(self, now_ns: int) -> bool:
@@ -380,8 +392,12 @@ class PlatformService(Core):
         return out
 
     def next_wakeup_ns(self, now_ns: int) -> int | None:
-        pending = self.safety.next_write_ns() if self.safety is not None else None  # the next write slot
-        return self._next_tick if pending is None else min(self._next_tick, pending)
+        slot = self.safety.next_write_ns() if self.safety is not None else None  # the next write slot
+        if slot is None:
+            return self._next_tick
+        if slot <= self._next_tick + self._tick_slack_ns:
+            return slot  # its step does the own tick's work too (OWN_TICK_SLACK)
+        return self._next_tick
 
     # -- the step ----------------------------------------------------------------------------
 
@@ -446,10 +462,27 @@ class PlatformService(Core):
             self._note_physics_frame(inbox)
             return self._drain_selector([])
         out = self._tick(now_ns, command)
-        if now_ns >= self._next_tick:
-            self._next_tick = self._ticks.take(now_ns).deadline_ns + self._ticks.period_ns
+        self._schedule_own_tick(now_ns)
         self._note_physics_frame(inbox)
         return out
+
+    def _schedule_own_tick(self, now_ns: int) -> None:
+        """After a step that did an own tick's work: when the next one is due."""
+        assert self.safety is not None
+        period = self._ticks.period_ns
+        if self.safety.next_write_ns() is not None:
+            # The write grid runs: every step does the tick's work, so the next own tick is due a
+            # period after this one, and next_wakeup_ns leaves it to a slot within the slack.
+            self._next_tick = now_ns + period
+            self._ticks_on_slots = True
+            return
+        if self._ticks_on_slots:
+            # The grid has stopped (parked, a stop settled): the absolute grid again, from here.
+            self._ticks_on_slots = False
+            self._ticks = RateKeeper(self.p.tick_hz, clock=None, start_ns=now_ns)
+            self._next_tick = now_ns
+        if now_ns >= self._next_tick:
+            self._next_tick = self._ticks.take(now_ns).deadline_ns + period
 
     def _note_physics_frame(self, inbox: Inbox) -> None:
         # After the write: the next step's failover check sees physics at most one step older.
@@ -596,7 +629,7 @@ class PlatformService(Core):
     def control(self, op: str, args: dict[str, Any], now_ns: int) -> dict[str, Any]:
         safety = self.safety
         assert safety is not None
-        # The transitions these cause are published with the next tick (within 1/tick_hz).
+        # The transitions these cause are published with the next step (within 1.25/tick_hz).
         if op in ("arm", "disarm", "reset", "park"):
             if op == "arm":
                 self._take_heartbeat(self._inbox, now_ns)  # one put just before this request counts
