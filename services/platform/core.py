@@ -52,6 +52,7 @@ be answered the same twice.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -90,10 +91,14 @@ HOLD_TOLERANCE_COUNTS = 9.0
 # shell late by more than MAX_CATCH_UP_SLOTS starts a new grid.
 PHASE_STEP_NS = 1_000
 PHASE_MARGIN_NS = 200_000
-# The arrivals it follows (2.8 s at 90 Hz), and where among them: after all but one in 200, so
-# the few commands later than their slot (they wait for the next) stay under the p99 of latency.
-PHASE_WINDOW = 256
-PHASE_QUANTILE = 99.5
+# The arrivals it follows (11 s at 90 Hz), and where among them: after 99 in 100, so the few
+# commands later than their slot (they wait for the next) stay at the p99 of latency. A long
+# window, so that quantile rests on ten arrivals, not two: with fewer, one hiccup of the sender's
+# host moved the target by milliseconds and the slow steering never settled. It is looked at
+# every PHASE_LOOK_SLOTS slots (the steering moves 64 µs meanwhile at most).
+PHASE_WINDOW = 1024
+PHASE_QUANTILE = 99.0
+PHASE_LOOK_SLOTS = 64
 MAX_CATCH_UP_SLOTS = 12
 STARVED_NS = 50_000_000  # a gap between steps this long means the loop was starved
 
@@ -644,11 +649,13 @@ class SafetyController:
         if len(arrivals) < 16:
             return None
         slot = self._frame_ns
-        mean_gap = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
-        slots_per_command = max(1, round(mean_gap / slot))
-        if abs(mean_gap - slots_per_command * slot) > 0.1 * slot:
-            # Not one command per whole number of slots (a stream at another rate, a burst after a
-            # stall): there is no phase to lock onto; the grid keeps its own.
+        # The median gap, not the mean: one pause in the window (a restarted sender, a stall before
+        # the arm) does not hide the steady stream around it.
+        gap = percentile([b - a for a, b in itertools.pairwise(arrivals)], 50)
+        slots_per_command = max(1, round(gap / slot))
+        if abs(gap - slots_per_command * slot) > 0.1 * slot:
+            # Not one command per whole number of slots (a stream at another rate): there is no
+            # phase to lock onto; the grid keeps its own.
             return None
         period = slots_per_command * slot
         half = period // 2
@@ -665,7 +672,7 @@ class SafetyController:
         self._slots_since_steer += 1
         if self.mode not in (Mode.SOFT_START, Mode.ACTIVE):
             return 0
-        if self._slots_since_steer >= 8:
+        if self._slots_since_steer >= PHASE_LOOK_SLOTS:
             self._slots_since_steer = 0
             target = self._phase_target_ns()
             slot, half_slot = self._frame_ns, self._frame_ns // 2
@@ -687,6 +694,7 @@ class SafetyController:
             last = self._last_valid_ns
             if last is None or now_ns - last > self._watchdog_ns:
                 self._stream_start_ns = now_ns  # a new steady stream starts here
+                self._arrivals.clear()  # and its phase is its own
             self._last_valid_ns = now_ns
             # Its receive time: the write grid's phase is steered to come just after nearly all
             # of them, so a command rarely waits long for its slot (see _phase_step).
