@@ -129,9 +129,12 @@ class Proc:
         self.threads_start_s = thread_cpu_s(self.pid)
 
     def close_window(self) -> None:
-        """Read it again at the window's end: the CPU in between, per thread too."""
-        self.cpu_end_s = cpu_s(self.pid)
+        """Read it again at the window's end: the CPU in between, per thread too. The threads are
+        read first here and last at the start, so the process's window holds theirs: a thread
+        read after the process at the end counted CPU the process's figure had not (CI saw
+        0.04 s more in the threads than in the whole)."""
         end_threads = thread_cpu_s(self.pid)
+        self.cpu_end_s = cpu_s(self.pid)
         self.threads_s = {k: v - self.threads_start_s.get(k, 0.0) for k, v in end_threads.items()}
         self.thread_count = _thread_count(self.pid)
 
