@@ -27,11 +27,12 @@ def test_a_short_run_measures_the_rig_and_the_floor_consistently(tmp_path: Path)
             cpu = p["cpu_end_s"] - p["cpu_start_s"]
             assert 0 <= p["percent_of_one_core"] <= 100 * cores, p
             assert p["percent_of_one_core"] == pytest.approx(100 * cpu / run["window_s"])
-            # Its threads' CPU is part of it (each read in clock ticks, a moment apart from the
-            # process's; a thread that ended in the window, such as a Zenoh blocking-pool thread,
-            # is in the process's figure only).
+            # Its threads' CPU is part of it (read inside the process's window; a thread that ended
+            # in it, such as a Zenoh blocking-pool thread, is in the process's figure only). Each
+            # figure is whole clock ticks, truncated: a thread's difference of two may be one tick
+            # over its CPU, the process's one under (CI saw 0.43 s against 0.40 s).
             assert p["threads_s"] and p["thread_count"] > 0
-            assert sum(p["threads_s"].values()) <= cpu + 3 * tick, p
+            assert sum(p["threads_s"].values()) <= cpu + (p["thread_count"] + 1) * tick + 1e-9, p
         # ... and, summed over the run, nearly all of it.
         threads = sum(sum(p["threads_s"].values()) for p in run["processes"])
         assert threads >= 0.85 * sum(p["cpu_end_s"] - p["cpu_start_s"] for p in run["processes"])
