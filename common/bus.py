@@ -284,7 +284,9 @@ class Subscriber(Generic[M]):
         """Take what waits in the ring (a pull subscriber) into the latest slot or the queue."""
         stamped = self._stamped
         if stamped is not None:
-            while stamped:
+            # What waits now, not what keeps coming while it is decoded: a flood cannot hold the
+            # take (the deque's bound caps this at maxlen).
+            for _ in range(len(stamped)):
                 recv_ns, sample = stamped.popleft()
                 self._store(self._receive(sample, recv_ns))
             return
