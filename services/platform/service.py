@@ -61,7 +61,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from drivesim.common.bus import Received
+from drivesim.common.bus import LogLimiter, Received
 from drivesim.common.clock import Clock, RateKeeper, SystemClock
 from drivesim.common.config import ConfigError, Params, param
 from drivesim.common.messages import EngagedHeartbeat, Message, PlatformCommand, PlatformEvent, PlatformMode
@@ -254,6 +254,7 @@ class PlatformService(Core):
         # not push the next one back (the grid starts at start()).
         self._ticks = RateKeeper(p.tick_hz, clock=None)
         self._next_tick = 0
+        self._error_log = LogLimiter()  # step failures: the first few with their traceback, then every hundredth
         self._tick_slack_ns = round(OWN_TICK_SLACK * self._ticks.period_ns)
         self._ticks_on_slots = False  # the own ticks count from the last step (the write grid runs)
         # A state goes out with every step that takes a command or writes the platform's own
@@ -409,7 +410,8 @@ class PlatformService(Core):
             # the safety controller parks it (if it moves) and latches; its own ticks keep running here.
             self.counters.add("step_errors")
             self.last_error = f"step: {type(exc).__name__}: {exc}"
-            log.exception("platform step failed; parking")
+            if self._error_log.should_log("step"):  # a fault that repeats each step is logged, not formatted each time
+                log.exception("platform step failed (%d so far); parking", self.counters.get("step_errors"))
             safety = self.safety
             if safety is None:
                 return []
@@ -417,8 +419,14 @@ class PlatformService(Core):
             try:
                 return self._tick(now_ns, None)
             except Exception:
-                log.exception("platform tick failed too")
+                if self._error_log.should_log("tick"):
+                    log.exception("platform tick failed too")
                 return self._drain_transitions(safety.step(now_ns, None))
+            finally:
+                # The step that failed never scheduled the next own tick: without this the loop
+                # would wake at once, fail again and spin at real-time priority, starving the
+                # kernel's serial work on that core (and with it the read-back the park needs).
+                self._schedule_own_tick(now_ns)
 
     def _following(self) -> bool:
         return self.safety is not None and self.safety.mode in _FOLLOWING

@@ -328,6 +328,27 @@ def test_an_exception_in_the_step_parks_the_seat(rig: Harness, monkeypatch: pyte
     assert abs(known(svc.safety.limited_pose)[0]) < 1e-6  # parked, then latched
 
 
+def test_a_step_that_keeps_failing_does_not_make_the_loop_spin(rig: Harness, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop runs at real-time priority: were it woken at once after each failed step, it would
+    take its core from the kernel's serial work (the read-back the park needs) for as long as the
+    fault lasts. After every failing step, the next wake-up lies ahead, at a slot or an own tick."""
+    rig.engage("study")
+    rig.run(1.0, "study", pitch=math.radians(4.0))
+    svc = rig.svc
+
+    def broken(now_ns: int, **_: object):
+        raise ValueError("injected")
+
+    monkeypatch.setattr(svc.selector, "next_command", broken)
+    errors_before = svc.counters.get("step_errors")
+    for _ in range(3 * 90):
+        rig.step([rig.command("study", math.radians(4.0))])
+        now = rig.clock.now_ns()
+        wake = svc.next_wakeup_ns(now)
+        assert wake is not None and wake > now, f"woken again at once ({(wake or 0) - now} ns ahead)"
+    assert svc.counters.get("step_errors") - errors_before == 3 * 90
+
+
 FINITE_EXTREMES = st.one_of(
     st.sampled_from([1e308, -1e308, 5e-324, -0.0, 1e6, -1e6, math.pi]),
     st.floats(allow_nan=False, allow_infinity=False),
