@@ -664,7 +664,15 @@ class SafetyController:
         # median, so the bulk sits in the middle of the window.
         centre = newest + int(percentile([((a - newest + half) % period) - half for a in arrivals], 50))
         late = [((a - centre + half) % period) - half for a in arrivals]
-        return centre + int(percentile(late, PHASE_QUANTILE, rule="above")) + PHASE_MARGIN_NS
+        # A stream whose clock runs slower than ours (another host) comes steadily later, and the
+        # quantile of the whole window then lags its newest arrivals by about the drift between the
+        # window's two halves: those arrivals would pass the grid and wait a whole slot. The target
+        # is carried forward by that much. Only forward: the estimate is noisy (means of jittered
+        # phases, cheap; a hiccup moves them by its share only), and a grid a little late costs
+        # latency, one a little early a slot.
+        h = len(late) // 2
+        drift = max(0.0, sum(late[h:]) / (len(late) - h) - sum(late[:h]) / h)
+        return centre + int(percentile(late, PHASE_QUANTILE, rule="above") + drift) + PHASE_MARGIN_NS
 
     def _phase_step(self) -> int:
         """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS) towards the phase target: the
