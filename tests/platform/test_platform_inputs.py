@@ -312,15 +312,20 @@ def test_tune_reads_back_and_saves_only_when_asked(monkeypatch: pytest.MonkeyPat
     assert len(saved) == 1
 
 
-def test_an_exception_in_the_step_parks_the_seat(rig: Harness, monkeypatch: pytest.MonkeyPatch) -> None:
+def break_every_step(rig: Harness, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Engaged and following, then an exception in every step from here on."""
     rig.engage("study")
-    rig.run(2.0, "study", pitch=math.radians(4.0))
-    svc = rig.svc
+    rig.run(1.0, "study", pitch=math.radians(4.0))
 
     def broken(now_ns: int, **_: object):
         raise ValueError("injected")
 
-    monkeypatch.setattr(svc.selector, "next_command", broken)
+    monkeypatch.setattr(rig.svc.selector, "next_command", broken)
+
+
+def test_an_exception_in_the_step_parks_the_seat(rig: Harness, monkeypatch: pytest.MonkeyPatch) -> None:
+    break_every_step(rig, monkeypatch)
+    svc = rig.svc
     rig.run(3.0, "study", pitch=math.radians(4.0))
     assert svc.safety is not None
     assert svc.counters.get("step_errors") > 0 and "injected" in svc.last_error
@@ -332,14 +337,8 @@ def test_a_step_that_keeps_failing_does_not_make_the_loop_spin(rig: Harness, mon
     """The loop runs at real-time priority: were it woken at once after each failed step, it would
     take its core from the kernel's serial work (the read-back the park needs) for as long as the
     fault lasts. After every failing step, the next wake-up lies ahead, at a slot or an own tick."""
-    rig.engage("study")
-    rig.run(1.0, "study", pitch=math.radians(4.0))
+    break_every_step(rig, monkeypatch)
     svc = rig.svc
-
-    def broken(now_ns: int, **_: object):
-        raise ValueError("injected")
-
-    monkeypatch.setattr(svc.selector, "next_command", broken)
     errors_before = svc.counters.get("step_errors")
     for _ in range(3 * 90):
         rig.step([rig.command("study", math.radians(4.0))])
