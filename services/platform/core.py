@@ -675,19 +675,28 @@ class SafetyController:
         return centre + int(percentile(late, PHASE_QUANTILE, rule="above") + drift) + PHASE_MARGIN_NS
 
     def _phase_step(self) -> int:
-        """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS) towards the phase target: the
-        nearest slot to it, within half a slot."""
+        """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS) towards the phase target, as
+        the last look (:meth:`look_at_phase`) set it."""
         self._slots_since_steer += 1
         if self.mode not in (Mode.SOFT_START, Mode.ACTIVE):
             return 0
-        if self._slots_since_steer >= PHASE_LOOK_SLOTS:
-            self._slots_since_steer = 0
-            target = self._phase_target_ns()
-            slot, half_slot = self._frame_ns, self._frame_ns // 2
-            self._steer_ns = 0 if target is None else ((target - self._next_frame_ns + half_slot) % slot) - half_slot
         step = max(-PHASE_STEP_NS, min(PHASE_STEP_NS, self._steer_ns))
         self._steer_ns -= step
         return step
+
+    def look_at_phase(self) -> None:
+        """Every PHASE_LOOK_SLOTS slots, where the grid should steer: to the nearest slot to the
+        phase target, within half a slot.
+
+        The shell calls this after a step's bytes are out, not inside :meth:`step`: the look
+        (1024 arrivals sorted three times) takes most of a millisecond of Python, and inside the
+        step it delayed one write in 64, more than the 1 % a p99 leaves."""
+        if self._slots_since_steer < PHASE_LOOK_SLOTS or self.mode not in (Mode.SOFT_START, Mode.ACTIVE):
+            return
+        self._slots_since_steer = 0
+        target = self._phase_target_ns()
+        slot, half_slot = self._frame_ns, self._frame_ns // 2
+        self._steer_ns = 0 if target is None else ((target - self._next_frame_ns + half_slot) % slot) - half_slot
 
     def step(self, now_ns: int, command: PoseCommand | None = None) -> SafetyOutput:
         if now_ns - self._last_step_ns > STARVED_NS:

@@ -540,6 +540,7 @@ class PlatformService(Core):
         data = self.link.read() if self.link.is_open else b""
         if data:
             safety.feed_serial(now_ns, data)
+        safety.look_at_phase()  # the write grid's occasional look, after the bytes (see there)
         out = self._drain_transitions(result)
         if state is not None:
             out.append(("state", self._state_msg(state, command, write_ns, command_frame)))

@@ -315,6 +315,7 @@ class Drive:
         before = self.safety.mode
         out = self.safety.step(now, cmd)
         self.plant.apply(now, out)
+        self.safety.look_at_phase()  # as the service's shell does, after the bytes
         wrote = bool(out.serial and smc3.decode_targets(out.serial))
         if wrote:
             self.write_modes.append((before, self.safety.mode))
