@@ -48,7 +48,8 @@ def flood_run(tmp_path_factory: pytest.TempPathFactory) -> LoadedRun:
     strict=False,
     reason="issue #17, open: quiet runs park or stay ACTIVE, but on a machine shared with other real-time work "
     "the flood can still end in a false tracking_error or motor_power_lost FAULT with the seat held where it "
-    "stands (docs/platform.md, 'A hostile flood'); every service stays alive",
+    "stands; the read-back stalls because the kernel's tty work (a normal-priority kworker) is starved on a vCPU "
+    "full of real-time threads (docs/platform.md, 'A hostile flood'); every service stays alive",
 )
 def test_a_hostile_flood_kills_no_service_and_never_leaves_the_seat_latched_where_it_stands(
     flood_run: LoadedRun,
@@ -62,8 +63,9 @@ def test_a_hostile_flood_kills_no_service_and_never_leaves_the_seat_latched_wher
 
 @pytest.mark.xfail(
     strict=False,
-    reason="issue #17: under the flood the emulator still sees write gaps of 0.2-0.45 s on this 2-core VM; the "
-    "platform loop's slow steps are spent blocked, not computing (docs/platform.md, 'A hostile flood')",
+    reason="issue #17: under the flood the emulator still sees write gaps of 0.2-0.45 s on this 2-core VM: its "
+    "firmware thread waits in poll() for the kernel's tty work, starved on a vCPU full of real-time threads "
+    "(docs/platform.md, 'Where the read-back goes under the flood')",
 )
 def test_while_active_under_the_flood_no_write_gap_exceeds_two_frames(flood_run: LoadedRun) -> None:
     modes = [m for m, _ in flood_run.seen]
