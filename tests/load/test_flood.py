@@ -44,6 +44,14 @@ def flood_run(tmp_path_factory: pytest.TempPathFactory) -> LoadedRun:
     return run_loaded(tmp_path_factory, "flood", flood)
 
 
+def test_a_hostile_flood_kills_no_service(flood_run: LoadedRun) -> None:
+    """What already holds here, so CI fails if it stops holding (the seat's outcome is the xfail
+    below): the flood ran, and every service answered its status query after it."""
+    sent = re.search(r"flood: (\d+) messages on (\d+) keys", flood_run.load_output)
+    assert sent is not None and int(sent.group(1)) > 0, flood_run.load_output
+    assert flood_run.alive and all(flood_run.alive.values()), flood_run.alive
+
+
 @pytest.mark.xfail(
     strict=False,
     reason="issue #17, open: quiet runs park or stay ACTIVE, but on a machine shared with other real-time work "
