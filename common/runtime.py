@@ -577,7 +577,11 @@ class ServiceShell:
         else:
             log.info("%s: real-time scheduling, SCHED_FIFO priority %d", self.service, priority)
 
-    RECORDER_MATCH_S = 2.0
+    # Both waits end as soon as their answer is in (a few ms on a quiet machine); the bounds are
+    # for a loaded host, where the demo's recording once missed the platform's starting
+    # parameters (CI, two cores shared with a headless browser test).
+    RECORDER_ALIVE_S = 2.0
+    RECORDER_MATCH_S = 5.0
 
     def _await_recorder(self) -> None:
         """If a recorder runs, wait (a little) until its subscription has reached this session.
@@ -589,7 +593,7 @@ class ServiceShell:
         if self.service == "recorder":
             return
         try:
-            if not any(service == "recorder" for service, _ in self.bus.alive(0.5)):
+            if not any(service == "recorder" for service, _ in self.bus.alive(self.RECORDER_ALIVE_S)):
                 return
         except Exception:  # no answer about liveliness: start as before
             return
