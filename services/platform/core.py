@@ -55,6 +55,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -99,8 +100,63 @@ PHASE_MARGIN_NS = 200_000
 PHASE_WINDOW = 1024
 PHASE_QUANTILE = 99.0
 PHASE_LOOK_SLOTS = 64
+# Two crystals' worst disagreement the grid follows as a drift (each ±100 ppm, a generous bound).
+MAX_CLOCK_DRIFT_PPM = 200.0
 MAX_CATCH_UP_SLOTS = 12
 STARVED_NS = 50_000_000  # a gap between steps this long means the loop was starved
+
+
+def interquartile_mean(values: list[int]) -> float:
+    """The mean of the middle half: as steady as the mean for jittered phases, and a run of
+    outliers shorter than a quarter of them does not move it."""
+    ordered = sorted(values)
+    n = len(ordered)
+    middle = ordered[n // 4 : n - n // 4]
+    return sum(middle) / len(middle)
+
+
+def phase_target_ns(arrivals: Sequence[int], slot_ns: int) -> int | None:
+    """A time the write slots should fall on (modulo one slot): just after the PHASE_QUANTILE
+    of the recent arrivals' phases, plus a margin; None without a steady stream to follow.
+
+    The phases are taken over the command period (one or more whole slots: two at 90 Hz),
+    centred on their median, so a spread of arrivals up to a whole command period is seen as
+    it is, not wrapped around one slot. Any slot of the grid may be the one just after them."""
+    if len(arrivals) < 16:
+        return None
+    # The median gap, not the mean: one pause in the window (a restarted sender, a stall before
+    # the arm) does not hide the steady stream around it.
+    gap = percentile([b - a for a, b in itertools.pairwise(arrivals)], 50)
+    slots_per_command = max(1, round(gap / slot_ns))
+    if abs(gap - slots_per_command * slot_ns) > 0.1 * slot_ns:
+        # Not one command per whole number of slots (a stream at another rate): there is no
+        # phase to lock onto; the grid keeps its own.
+        return None
+    period = slots_per_command * slot_ns
+    half = period // 2
+    newest = arrivals[-1]
+    # The phases' centre is their circular mean (each arrival a point on the period's circle), so
+    # the bulk sits in the middle of (-P/2, P/2] however it lies around the newest arrival: a
+    # median of phases taken against the newest one wrapped a spread stream (a jump in phase
+    # plus jitter) around the circle and cut it in two.
+    w = 2 * math.pi / period
+    x = sum(math.cos(w * (a - newest)) for a in arrivals)
+    y = sum(math.sin(w * (a - newest)) for a in arrivals)
+    centre = newest + round(math.atan2(y, x) / w)
+    late = [((a - centre + half) % period) - half for a in arrivals]
+    # A stream whose clock runs slower than ours (another host) comes steadily later, and the
+    # quantile of the whole window then lags its newest arrivals by about the drift between the
+    # window's two halves: those arrivals would pass the grid and wait a whole slot. The target
+    # is carried forward by that much, taken as the difference of the halves' medians (a run of
+    # late arrivals shorter than a quarter of the window does not move it) and capped at what two
+    # clocks MAX_CLOCK_DRIFT_PPM apart drift over half the window: a jump in phase (another sender
+    # took over) is not a drift, and uncapped it carried the target past the stream by the whole
+    # jump for the window's length. Only forward: a grid a little late costs latency, one a
+    # little early a slot.
+    h = len(late) // 2
+    cap = MAX_CLOCK_DRIFT_PPM * 1e-6 * (newest - arrivals[0]) / 2
+    drift = min(cap, max(0.0, interquartile_mean(late[h:]) - interquartile_mean(late[:h])))
+    return centre + int(percentile(late, PHASE_QUANTILE, rule="above") + drift) + PHASE_MARGIN_NS
 
 
 class Reason(Enum):
@@ -639,40 +695,7 @@ class SafetyController:
         return self._emitting and self.link_ok and now_ns >= self._next_frame_ns
 
     def _phase_target_ns(self) -> int | None:
-        """A time the write slots should fall on (modulo one slot): just after the PHASE_QUANTILE
-        of the recent arrivals' phases, plus a margin; None without a steady stream to follow.
-
-        The phases are taken over the command period (one or more whole slots: two at 90 Hz),
-        centred on their median, so a spread of arrivals up to a whole command period is seen as
-        it is, not wrapped around one slot. Any slot of the grid may be the one just after them."""
-        arrivals = self._arrivals
-        if len(arrivals) < 16:
-            return None
-        slot = self._frame_ns
-        # The median gap, not the mean: one pause in the window (a restarted sender, a stall before
-        # the arm) does not hide the steady stream around it.
-        gap = percentile([b - a for a, b in itertools.pairwise(arrivals)], 50)
-        slots_per_command = max(1, round(gap / slot))
-        if abs(gap - slots_per_command * slot) > 0.1 * slot:
-            # Not one command per whole number of slots (a stream at another rate): there is no
-            # phase to lock onto; the grid keeps its own.
-            return None
-        period = slots_per_command * slot
-        half = period // 2
-        newest = arrivals[-1]
-        # Each arrival's phase against the newest one's, in (-P/2, P/2]; then against their
-        # median, so the bulk sits in the middle of the window.
-        centre = newest + int(percentile([((a - newest + half) % period) - half for a in arrivals], 50))
-        late = [((a - centre + half) % period) - half for a in arrivals]
-        # A stream whose clock runs slower than ours (another host) comes steadily later, and the
-        # quantile of the whole window then lags its newest arrivals by about the drift between the
-        # window's two halves: those arrivals would pass the grid and wait a whole slot. The target
-        # is carried forward by that much. Only forward: the estimate is noisy (means of jittered
-        # phases, cheap; a hiccup moves them by its share only), and a grid a little late costs
-        # latency, one a little early a slot.
-        h = len(late) // 2
-        drift = max(0.0, sum(late[h:]) / (len(late) - h) - sum(late[:h]) / h)
-        return centre + int(percentile(late, PHASE_QUANTILE, rule="above") + drift) + PHASE_MARGIN_NS
+        return phase_target_ns(self._arrivals, self._frame_ns)
 
     def _phase_step(self) -> int:
         """This slot's shift of the grid (|shift| ≤ PHASE_STEP_NS) towards the phase target, as

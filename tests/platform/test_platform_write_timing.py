@@ -18,12 +18,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivesim.services.platform.core import (
+    MAX_CLOCK_DRIFT_PPM,
     PHASE_LOOK_SLOTS,
     PHASE_MARGIN_NS,
     PHASE_STEP_NS,
     PHASE_WINDOW,
     Mode,
     SafetyConfig,
+    phase_target_ns,
 )
 from drivesim.services.platform.envelope import EnvelopeLimits, EnvelopeRegion
 from drivesim.services.platform.kinematics import SeatPose
@@ -86,11 +88,62 @@ def test_at_90_hz_the_grid_starts_just_after_the_arrivals_and_follows_their_drif
     assert all(s[2] is Mode.ACTIVE for s in steps)
     waits = [next(t for t in writes if t >= a) - a for a in came[:-1]]
     # The margin, the window's own drift (its quantile leans on its oldest arrivals when the stream
-    # runs fast), the steering's lag (PHASE_LOOK_SLOTS between looks), the largest arrival past the
-    # quantile.
+    # runs fast), the most the drift estimate may carry the target forward (noise included: it is
+    # capped at MAX_CLOCK_DRIFT_PPM over half the window), the steering's lag (PHASE_LOOK_SLOTS
+    # between looks), the largest arrival past the quantile. A grid that lags a slow stream makes
+    # its arrivals wait a whole slot (5.6 ms), far beyond this.
     window_drift_ns = abs(drift_ppm) * 1e-6 * PHASE_WINDOW * period_ns
-    bound = jitter_ms * MS + PHASE_MARGIN_NS + window_drift_ns + 2 * PHASE_LOOK_SLOTS * PHASE_STEP_NS + 50_000
+    carry_ns = MAX_CLOCK_DRIFT_PPM * 1e-6 * (came[-1] - came[0]) / 2
+    bound = (
+        jitter_ms * MS + PHASE_MARGIN_NS + window_drift_ns + carry_ns + 2 * PHASE_LOOK_SLOTS * PHASE_STEP_NS + 50_000
+    )
     assert max(waits) <= bound, f"waited up to {max(waits) / 1e6:.2f} ms (bound {bound / 1e6:.2f} ms)"
+
+
+def phase_after(target_ns: int, anchor_ns: int, period_ns: int) -> int:
+    """Where target_ns falls after anchor_ns, modulo one command period, in (-P/2, P/2]."""
+    return ((target_ns - anchor_ns + period_ns // 2) % period_ns) - period_ns // 2
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    jump_ms=st.floats(0.5, 5.0),
+    at=st.floats(0.3, 0.7),
+    jitter_ms=st.floats(0.0, 2.0),
+    seed=st.integers(0, 2**16),
+)
+def test_a_jump_in_phase_is_not_taken_for_a_drift(jump_ms: float, at: float, jitter_ms: float, seed: int) -> None:
+    # Another sender takes over part-way through the window, its frames later by jump_ms: the
+    # grid's target must land just after the new stream (its jitter, the margin), carried forward
+    # by no more than the clock drift a real pair of hosts could have over half the window. (The
+    # difference of the halves' means read the whole jump as drift: a target late by it for 11 s.)
+    rng = random.Random(seed)
+    period_ns = 2 * PERIOD_NS
+    jump_ns = round(jump_ms * MS)
+    cut = round(at * PHASE_WINDOW)
+    arrivals = [
+        k * period_ns + (jump_ns if k >= cut else 0) + round(rng.uniform(0.0, jitter_ms) * MS)
+        for k in range(PHASE_WINDOW)
+    ]
+    target = phase_target_ns(arrivals, PERIOD_NS)
+    assert target is not None
+    cap_ns = MAX_CLOCK_DRIFT_PPM * 1e-6 * (arrivals[-1] - arrivals[0]) / 2
+    after_new = phase_after(target, (PHASE_WINDOW - 1) * period_ns + jump_ns, period_ns)
+    assert after_new <= jitter_ms * MS + PHASE_MARGIN_NS + cap_ns + 1_000, after_new / 1e6
+    # and still after (nearly) every arrival of the stream that sends now
+    assert after_new >= PHASE_MARGIN_NS - 1_000, after_new / 1e6
+
+
+def test_a_run_of_late_arrivals_does_not_carry_the_target_forward() -> None:
+    # A hiccup of the sender's host: 40 arrivals in a row 4 ms late, in the newer half. Fewer than a
+    # quarter of the window, so the drift estimate (medians) ignores them; and more than the 1 %
+    # the quantile leaves, so the target covers them, but by no more than their own lateness.
+    period_ns = 2 * PERIOD_NS
+    late = range(700, 740)
+    arrivals = [k * period_ns + (4 * MS if k in late else 0) for k in range(PHASE_WINDOW)]
+    target = phase_target_ns(arrivals, PERIOD_NS)
+    assert target is not None
+    assert phase_after(target, 0, period_ns) == 4 * MS + PHASE_MARGIN_NS
 
 
 # -- arrival patterns and motions ----------------------------------------------------------------
