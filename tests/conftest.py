@@ -30,9 +30,10 @@ SUPPORT = REPO / "tests" / "support"
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Every slow test (real processes, a browser, real-time timing) in one lane: under
     ``--dist loadgroup`` they run one after another on one worker, never beside each other; the
-    quick tests share the other worker (two cores: two such suites at once make timing lie)."""
+    quick tests share the other worker (two cores: two such suites at once make timing lie). A slow
+    test marked ``beside_ok`` (it times nothing and runs no real-time process) may run in either."""
     for item in items:
-        if item.get_closest_marker("slow") is not None:
+        if item.get_closest_marker("slow") is not None and item.get_closest_marker("beside_ok") is None:
             item.add_marker(pytest.mark.xdist_group("serial"))
 
 

@@ -25,7 +25,8 @@ from drivesim.services.launcher import wait_for_tcp
 
 from .conftest import child_env, free_port
 
-pytestmark = pytest.mark.slow
+# Slow (pip), but nothing in it is timed or real-time (--no-realtime): it may run beside the lane.
+pytestmark = [pytest.mark.slow, pytest.mark.beside_ok]
 
 REPO = Path(__file__).resolve().parent.parent
 NOT_SOURCE = shutil.ignore_patterns(
