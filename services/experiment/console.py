@@ -543,7 +543,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         code = EXIT_INTERRUPTED
         console = Console(bus_link(bus, args.instance), io)
         done = threading.Event()
-        threading.Thread(target=watch_recording, args=(bus, args.recorder, console, done), daemon=True).start()
+        watcher = threading.Thread(target=watch_recording, args=(bus, args.recorder, console, done), daemon=True)
+        watcher.start()
         try:
             code = io.run(console.run)
         except KeyboardInterrupt:
@@ -554,6 +555,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             done.set()
             shell.request_stop()
             thread.join(10.0)
+            # Before the session closes: a thread still inside a Zenoh query when the interpreter
+            # shuts down is torn down through Rust frames, and the process aborts ("FATAL: exception
+            # not rethrown", exit 134; seen once in CI). Its query times out within a second.
+            watcher.join(5.0)
         return code
 
 
