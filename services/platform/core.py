@@ -1062,15 +1062,6 @@ class SafetyController:
         cfg = self.config
         sent = self.motor_targets[index]
         motor = self.kinematics.motors[index]
-        limit = cfg.tracking_error_deg * motor.counts_per_deg
-        position = fb.position
-        if position is not None and abs(position - sent) > limit:
-            if fb.track_since_ns is None:
-                fb.track_since_ns = now_ns
-            elif now_ns - fb.track_since_ns > cfg.tracking_error_time_s * NS_PER_S:
-                self._fault(now_ns, FaultCode.TRACKING_ERROR, f"motor {motor.channel}: {position - sent:+.0f}")
-        else:
-            fb.track_since_ns = None
         # The read-back target (8 bit) must match something we sent recently: no checksum on the wire.
         # Newest first, stopping at the first match (usually the last frame or the one before).
         sent_recently = matched = False
@@ -1082,6 +1073,7 @@ class SafetyController:
                 matched = True
                 break
         if sent_recently and not matched:
+            fb.track_since_ns = None  # against a target we never sent, following means nothing
             if fb.mismatch_since_ns is None:
                 fb.mismatch_since_ns = now_ns
             elif now_ns - fb.mismatch_since_ns > cfg.target_mismatch_time_s * NS_PER_S:
@@ -1090,11 +1082,24 @@ class SafetyController:
                     FaultCode.TARGET_MISMATCH,
                     f"motor {motor.channel}: firmware holds {reply.target_counts}, sent {sent}",
                 )
+            return
+        fb.mismatch_since_ns = None
+        # Once the firmware holds something we sent, whether the motor follows it is judged against
+        # that target, read in the same reply as the position (both 8 bit, one instant), not
+        # against what we wrote last: a write the controller has not received yet (the serial
+        # path late: a starved host, a pty behind a busy kworker) is not a motor that fails to
+        # follow. (Judged against our last write, the flood test's seat latched FAULT.)
+        error = counts - reply.target_counts
+        if abs(error) > cfg.tracking_error_deg * motor.counts_per_deg:
+            if fb.track_since_ns is None:
+                fb.track_since_ns = now_ns
+            elif now_ns - fb.track_since_ns > cfg.tracking_error_time_s * NS_PER_S:
+                self._fault(
+                    now_ns, FaultCode.TRACKING_ERROR, f"motor {motor.channel}: {error:+.0f} from the target it holds"
+                )
         else:
-            fb.mismatch_since_ns = None
-        if fb.mismatch_since_ns is None:
-            # Judged against what the firmware holds, once that is something we sent.
-            self._check_driven(now_ns, index, fb)
+            fb.track_since_ns = None
+        self._check_driven(now_ns, index, fb)
 
     def _check_driven(self, now_ns: int, index: int, fb: _MotorFeedback) -> None:
         """Lost drive: far from the target the firmware holds, and not getting any closer.
@@ -1108,12 +1113,10 @@ class SafetyController:
         """
         cfg = self.config
         reading = fb.reading + 1.5 if fb.reading is not None else None  # the 4-count step's centre
-        # While frames go out, what we last sent is the target (the read-back may lag behind it);
-        # while holding, what the firmware says it holds (after a reset: mid-travel).
-        if self._emitting and self.motor_targets is not None:
-            target: float | None = float(self.motor_targets[index])
-        else:
-            target = fb.firmware_target + 1.5 if fb.firmware_target is not None else None
+        # The target the firmware says it holds, read with the position (after a reset:
+        # mid-travel). Not what we wrote last: a write still on its way (a late serial path) is
+        # not a motor without power; the firmware holding something else is the mismatch check's.
+        target = fb.firmware_target + 1.5 if fb.firmware_target is not None else None
         if reading is None or target is None or not self.link_ok:
             fb.stall_since_ns = None
             return

@@ -29,8 +29,9 @@ class IdealPlant:
     targets: dict[str, int] = field(default_factory=lambda: {"A": 512, "B": 512, "C": 512})
     stuck: set[str] = field(default_factory=set)
     connected: bool = True
-    # What the firmware reports holding: the target of `report_lag` frames ago, plus an offset per
-    # channel (a lagging controller; one that holds something we never sent).
+    # A controller that gets each frame `report_lag` frames late (a late serial path): it holds,
+    # reports and drives to the target of that many frames ago. Plus an offset per channel on
+    # what it reports holding (a corrupt read-back: one that says it holds something never sent).
     report_lag: int = 0
     target_offset: dict[str, int] = field(default_factory=dict)
     frames: list[tuple[int, tuple[int, int, int]]] = field(default_factory=list)
@@ -40,9 +41,11 @@ class IdealPlant:
         self.targets = {c: round(p) for c, p in self.positions.items()}
         self.target_history: list[dict[str, int]] = [dict(self.targets)]
 
+    def held_target(self, channel: str) -> int:
+        return self.target_history[max(0, len(self.target_history) - 1 - self.report_lag)][channel]
+
     def reported_target(self, channel: str) -> int:
-        held = self.target_history[max(0, len(self.target_history) - 1 - self.report_lag)]
-        return held[channel] + self.target_offset.get(channel, 0)
+        return self.held_target(channel) + self.target_offset.get(channel, 0)
 
     def apply(self, now_ns: int, out: SafetyOutput) -> None:
         dt = (now_ns - self.last_ns) / 1e9
@@ -50,7 +53,7 @@ class IdealPlant:
         for c in "ABC":
             if c not in self.stuck:
                 step = self.speed * dt
-                self.positions[c] += max(-step, min(step, self.targets[c] - self.positions[c]))
+                self.positions[c] += max(-step, min(step, self.held_target(c) - self.positions[c]))
         if not self.connected or not out.serial:
             return
         decoded = smc3.decode_targets(out.serial)

@@ -122,6 +122,22 @@ def test_a_firmware_still_holding_a_recent_frame_is_no_fault():
     assert not any(t.reason is Reason.TARGET_MISMATCH for t in rig.transitions)
 
 
+@pytest.mark.parametrize("late_ms", [50, 100, 160])
+def test_a_controller_that_gets_its_frames_late_is_not_taken_for_a_motor_without_power(late_ms: int) -> None:
+    # The serial path late by up to 160 ms (inside the 200 ms the mismatch check allows): a starved
+    # host, or the pty's kworker under a flood. The firmware holds, reports and drives to a target
+    # that old while the cue moves fast; its motors follow that target. Neither the tracking check
+    # nor the motor-power check may read the late delivery as a motor that fails to follow (judged
+    # against our last write, the motor-power check did from 100 ms on).
+    late_frames = round(late_ms / 1000 / CFG.limits.frame_period_s)
+    rig = Rig()
+    rig.plant.report_lag = late_frames
+    rig.engage(sine())
+    rig.run(4.0, sine(6.0, 1.0))
+    faults = [(t.reason, t.detail) for t in rig.transitions if t.new is Mode.FAULT]
+    assert not faults and rig.safety.mode is Mode.ACTIVE, faults
+
+
 def test_a_motor_that_stops_following_is_caught_in_200_ms_and_held_where_it_stands():
     # A stuck motor looks to the host like one without power (the hardwired e-stop): the
     # firmware's target runs on while the motor stays. When it frees (power back), it must not
