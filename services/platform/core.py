@@ -521,6 +521,7 @@ class SafetyController:
         self._next_hold_ns = now_ns
         self.hold_frames = 0  # target frames sent to hold the seat where it is measured
         self.feedback_outliers = 0
+        self.stale_replies = 0  # read-back answers that came bunched after a gap: not judged
         self._version_candidate: int | None = None
         self._last_step_ns = now_ns
         self.parameter_replies: dict[str, tuple[int, int]] = {}  # newest answer per letter (tune read-back)
@@ -1050,11 +1051,25 @@ class SafetyController:
         if fb.outliers:
             fb.last_ns = None  # the jump was real: start the filter again where the seat is
         fb.outliers = 0
-        if fb.last_ns is not None and now_ns - fb.last_ns > 2.5 * self.config.feedback_poll_period_s * NS_PER_S:
-            fb.stall_since_ns = None  # not watched for a while (a starved loop): judge afresh from here
+        # A reply is judged only when it comes at the polls' own spacing. After a gap (a starved
+        # loop, a serial path that stalled) the answers that waited in a buffer arrive together:
+        # each says where the motor was when it answered, and the motor has moved on since. Read
+        # as the present, the first of them set the "no progress" clock's reference to a stale
+        # position, and a motor that had meanwhile run on towards an older target and had to
+        # come back looked like one without power (the flood test latched motor_power_lost).
+        # So: after a gap every clock starts afresh, the answers that come with it are not
+        # judged, and the next one at the normal spacing is the first judged again.
+        poll_ns = cfg.feedback_poll_period_s * NS_PER_S
+        spacing = now_ns - fb.last_ns if fb.last_ns is not None else None
+        if spacing is not None and spacing > 2.5 * poll_ns:
+            fb.stall_since_ns = fb.track_since_ns = fb.mismatch_since_ns = None
+        waited = spacing is not None and (spacing > 2.5 * poll_ns or spacing < 0.5 * poll_ns)
         fb.update(now_ns, counts)
         fb.reading = counts
         fb.firmware_target = reply.target_counts
+        if waited:
+            self.stale_replies += 1
+            return
         if not self._emitting or self.motor_targets is None:
             fb.track_since_ns = fb.mismatch_since_ns = None
             self._check_driven(now_ns, index, fb)

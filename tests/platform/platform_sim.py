@@ -36,6 +36,15 @@ class IdealPlant:
     target_offset: dict[str, int] = field(default_factory=dict)
     frames: list[tuple[int, tuple[int, int, int]]] = field(default_factory=list)
     last_ns: int = 0
+    # The serial path stalled until this time, both ways, as a pty behind a starved kworker does
+    # to the emulator: what the host writes meanwhile waits, the firmware's loop (and so its servo)
+    # stands still; then it reads everything at once, answering each poll with the position it
+    # last had, and only then catches up on the time that passed (towards the newest target).
+    stall_until_ns: int | None = None
+    # A servo lag (s): the motor closes on its target as a first-order lag, within `speed`
+    # (0: it goes at full speed until it is there). The emulator's model has 0.05 s.
+    lag_s: float = 0.0
+    _held_back: list[bytes] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.targets = {c: round(p) for c, p in self.positions.items()}
@@ -48,14 +57,31 @@ class IdealPlant:
         return self.held_target(channel) + self.target_offset.get(channel, 0)
 
     def apply(self, now_ns: int, out: SafetyOutput) -> None:
+        if self.stall_until_ns is not None:
+            if now_ns < self.stall_until_ns:
+                if self.connected and out.serial:
+                    self._held_back.append(out.serial)
+                return  # the firmware's loop stands still: no motion, no answer
+            self.stall_until_ns = None
+            waited, self._held_back = self._held_back, []
+            for data in waited:
+                self._serve(now_ns, data)
         dt = (now_ns - self.last_ns) / 1e9
         self.last_ns = now_ns
         for c in "ABC":
             if c not in self.stuck:
                 step = self.speed * dt
-                self.positions[c] += max(-step, min(step, self.held_target(c) - self.positions[c]))
+                error = self.held_target(c) - self.positions[c]
+                if self.lag_s > 0:
+                    error *= -math.expm1(-dt / self.lag_s)
+                self.positions[c] += max(-step, min(step, error))
         if not self.connected or not out.serial:
             return
+        self._serve(now_ns, out.serial)
+
+    def _serve(self, now_ns: int, serial: bytes) -> None:
+        """Take what the host wrote: targets, and an answer to each poll (at once)."""
+        out = SafetyOutput(serial, ())
         decoded = smc3.decode_targets(out.serial)
         if decoded:
             for ch, v in decoded:

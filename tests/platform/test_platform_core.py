@@ -138,6 +138,25 @@ def test_a_controller_that_gets_its_frames_late_is_not_taken_for_a_motor_without
     assert not faults and rig.safety.mode is Mode.ACTIVE, faults
 
 
+@pytest.mark.parametrize("stall_ms", [60, 120, 180])
+def test_answers_that_come_bunched_after_a_stalled_serial_path_are_not_a_motor_without_power(stall_ms: int) -> None:
+    # The serial path stalls both ways for up to 180 ms (shorter than the feedback timeout), every
+    # 0.4 s, while the cue moves fast: as the flood did to the emulator's pty. The answers then come
+    # together, each with the position the firmware had before its loop caught up. Read as the
+    # present, they set a stale reference for the motor-power check (the old core latched
+    # motor_power_lost or tracking_error here).
+    rig = Rig()
+    rig.plant.lag_s = 0.05  # the emulator's servo: a motor behind a fast cue by tens of counts
+    rig.engage(sine())
+    for _ in range(15):
+        rig.run(0.4, sine(6.0, 1.0))
+        rig.plant.stall_until_ns = rig.now + stall_ms * MS
+    rig.run(0.4, sine(6.0, 1.0))
+    faults = [(t.reason, t.detail) for t in rig.transitions if t.new is Mode.FAULT]
+    assert not faults and rig.safety.mode is Mode.ACTIVE, faults
+    assert rig.safety.stale_replies > 0  # the stalls did bunch the answers
+
+
 def test_a_motor_that_stops_following_is_caught_in_200_ms_and_held_where_it_stands():
     # A stuck motor looks to the host like one without power (the hardwired e-stop): the
     # firmware's target runs on while the motor stays. When it frees (power back), it must not
