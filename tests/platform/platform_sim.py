@@ -81,8 +81,7 @@ class IdealPlant:
 
     def _serve(self, now_ns: int, serial: bytes) -> None:
         """Take what the host wrote: targets, and an answer to each poll (at once)."""
-        out = SafetyOutput(serial, ())
-        decoded = smc3.decode_targets(out.serial)
+        decoded = smc3.decode_targets(serial)
         if decoded:
             for ch, v in decoded:
                 self.targets[ch] = v
@@ -92,14 +91,14 @@ class IdealPlant:
             first, second, third = (by_channel[m.channel] for m in kin.motors)
             self.frames.append((now_ns, (first, second, third)))
         replies = b""
-        if smc3.FEEDBACK_POLL in out.serial:
+        if smc3.FEEDBACK_POLL in serial:
             replies += b"".join(
                 smc3.encode_position_reply(i + 1, round(self.positions[c]), self.reported_target(c))
                 for i, c in enumerate("ABC")
             )
-        if smc3.STATUS_POLL in out.serial:
+        if smc3.STATUS_POLL in serial:
             replies += b"".join(smc3.encode_status_reply(i + 1, 1, 0, 0) for i in range(3))
-        if smc3.VERSION_QUERY in out.serial:
+        if smc3.VERSION_QUERY in serial:
             replies += smc3.encode_frame("v", 0, smc3.EXPECTED_VERSION)
         if replies:
             self.safety.feed_serial(now_ns, replies)
