@@ -54,10 +54,10 @@ def test_a_hostile_flood_kills_no_service(flood_run: LoadedRun) -> None:
 
 @pytest.mark.xfail(
     strict=False,
-    reason="issue #17, open: quiet runs park or stay ACTIVE, but on a machine shared with other real-time work "
-    "the flood can still end in a false tracking_error or motor_power_lost FAULT with the seat held where it "
-    "stands; the read-back stalls because the kernel's tty work (a normal-priority kworker) is starved on a vCPU "
-    "full of real-time threads (docs/platform.md, 'A hostile flood'); every service stays alive",
+    reason="issue #17: since the platform judges lost drive against the target the firmware holds and skips "
+    "answers bunched after a stall, 4 of 4 quiet 60 s runs stayed ACTIVE or parked (6 of 8 with the first fix "
+    "alone); kept non-strict until it has a record on a shared CI host, where the kernel's tty work (a "
+    "normal-priority kworker) starves worst (docs/platform.md, 'A hostile flood'); every service stays alive",
 )
 def test_a_hostile_flood_kills_no_service_and_never_leaves_the_seat_latched_where_it_stands(
     flood_run: LoadedRun,
