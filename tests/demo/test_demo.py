@@ -51,13 +51,17 @@ def test_demo_runs_every_service_and_says_where_everything_is(tmp_path: Path) ->
     # `drivesim up` starts the recorder first and the others once it has subscribed: the
     # recording holds every service's parameters as it started and physics from its first frame.
     first_seq: dict[str, int] = {}
-    with open_recording(recordings[0]) as rec:
-        for e in rec.raw():
-            key = e.key.split("/", 2)[2]
-            first_seq.setdefault(key, msgpack.unpackb(e.data)["seq"])
+    keys: set[str] = set()  # over every file: the experiment's start and splits begin new ones
+    for path in recordings:
+        with open_recording(path) as rec:
+            for e in rec.raw():
+                key = e.key.split("/", 2)[2]
+                keys.add(key)
+                if path == recordings[0]:
+                    first_seq.setdefault(key, msgpack.unpackb(e.data)["seq"])
     assert first_seq.get("physics/state") == 0, first_seq
     for service in ("platform", "physics", "input", "cueing"):
-        assert any(k.startswith(f"params/{service}/") for k in first_seq), (service, sorted(first_seq))
+        assert any(k.startswith(f"params/{service}/") for k in keys), (service, sorted(keys))
     assert (out / "fidelity" / "fidelity.md").exists()
     for where in ("recording", "results", "SSQ report", "cueing analysis"):
         assert where in done.stdout
