@@ -120,8 +120,9 @@ def phase_target_ns(arrivals: Sequence[int], slot_ns: int) -> int | None:
     of the recent arrivals' phases, plus a margin; None without a steady stream to follow.
 
     The phases are taken over the command period (one or more whole slots: two at 90 Hz),
-    centred on their median, so a spread of arrivals up to a whole command period is seen as
-    it is, not wrapped around one slot. Any slot of the grid may be the one just after them."""
+    centred on their circular mean, so a spread of arrivals up to most of a command period is
+    seen as it is, not wrapped around one slot. Any slot of the grid may be the one just after
+    them."""
     if len(arrivals) < 16:
         return None
     # The median gap, not the mean: one pause in the window (a restarted sender, a stall before
@@ -147,8 +148,8 @@ def phase_target_ns(arrivals: Sequence[int], slot_ns: int) -> int | None:
     # A stream whose clock runs slower than ours (another host) comes steadily later, and the
     # quantile of the whole window then lags its newest arrivals by about the drift between the
     # window's two halves: those arrivals would pass the grid and wait a whole slot. The target
-    # is carried forward by that much, taken as the difference of the halves' medians (a run of
-    # late arrivals shorter than a quarter of the window does not move it) and capped at what two
+    # is carried forward by that much, taken as the difference of the halves' interquartile means (a
+    # run of late arrivals shorter than a quarter of a half does not move it) and capped at what two
     # clocks MAX_CLOCK_DRIFT_PPM apart drift over half the window: a jump in phase (another sender
     # took over) is not a drift, and uncapped it carried the target past the stream by the whole
     # jump for the window's length. Only forward: a grid a little late costs latency, one a
@@ -257,7 +258,7 @@ class SafetyConfig:
     start_tolerance_deg: float = 0.5  # measured pose may sit this far outside the envelope
     feedback_poll_period_s: float = 0.02
     feedback_timeout_s: float = 0.25
-    tracking_error_deg: float = 4.0  # motor degrees between sent target and measured position
+    tracking_error_deg: float = 4.0  # motor degrees between the target the firmware holds and the read-back
     tracking_error_time_s: float = 0.3
     target_mismatch_counts: int = 12  # firmware-reported target vs what we sent (8-bit read-back)
     target_mismatch_time_s: float = 0.3
@@ -396,6 +397,7 @@ class _MotorFeedback:
     __slots__ = (
         "disabled_seen",
         "firmware_target",
+        "judged_ns",
         "last_ns",
         "mismatch_since_ns",
         "outliers",
@@ -413,6 +415,7 @@ class _MotorFeedback:
 
     def __init__(self) -> None:
         self.last_ns: int | None = None
+        self.judged_ns: int | None = None  # the newest answer that was judged (at the polls' spacing)
         self.firmware_target: int | None = None
         self.track_since_ns: int | None = None
         self.mismatch_since_ns: int | None = None
@@ -1069,7 +1072,16 @@ class SafetyController:
         fb.firmware_target = reply.target_counts
         if waited:
             self.stale_replies += 1
+            if (
+                self._emitting
+                and fb.judged_ns is not None
+                and now_ns - fb.judged_ns > cfg.feedback_timeout_s * NS_PER_S
+            ):
+                # Answers keep coming, but only bunched: a seat that cannot be watched, like one
+                # without read-back (else a link that only ever bunched would never be judged).
+                self._fault(now_ns, FaultCode.FEEDBACK_LOST, "read-back only in bursts: nothing judged")
             return
+        fb.judged_ns = now_ns
         if not self._emitting or self.motor_targets is None:
             fb.track_since_ns = fb.mismatch_since_ns = None
             self._check_driven(now_ns, index, fb)

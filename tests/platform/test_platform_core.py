@@ -157,6 +157,26 @@ def test_answers_that_come_bunched_after_a_stalled_serial_path_are_not_a_motor_w
     assert rig.safety.stale_replies > 0  # the stalls did bunch the answers
 
 
+def test_a_read_back_that_only_ever_comes_bunched_is_a_seat_that_cannot_be_watched() -> None:
+    # The other side of the rule above: if every answer comes bunched (the serial path stalls for
+    # 60 ms again and again), none is judged, so a motor without power could never be caught.
+    # After the feedback timeout without a judged answer the seat is taken as unwatched: the
+    # feedback_lost park (open loop), as for no read-back at all. Here the power is cut as well.
+    rig = Rig()
+    rig.plant.lag_s = 0.05
+    rig.engage(sine())
+    rig.plant.stuck = {"A", "B", "C"}
+    cut = rig.now
+    while rig.now - cut < 1000 * MS and rig.safety.mode is Mode.ACTIVE:
+        if rig.plant.stall_until_ns is None:
+            rig.plant.stall_until_ns = rig.now + 60 * MS
+        rig.run(0.005, sine(6.0, 1.0))
+    rig.run(0.005, sine(6.0, 1.0))  # a transition made while reading comes out with the next step
+    lost = [t for t in rig.transitions if t.reason is Reason.FEEDBACK_LOST]
+    assert lost, [(t.reason, t.detail) for t in rig.transitions[-3:]]
+    assert lost[0].time_ns - cut <= (CFG.feedback_timeout_s + 0.1) * 1e9, (lost[0].time_ns - cut) / 1e6
+
+
 def test_a_motor_that_stops_following_is_caught_in_200_ms_and_held_where_it_stands():
     # A stuck motor looks to the host like one without power (the hardwired e-stop): the
     # firmware's target runs on while the motor stays. When it frees (power back), it must not
