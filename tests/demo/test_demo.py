@@ -51,17 +51,15 @@ def test_demo_runs_every_service_and_says_where_everything_is(tmp_path: Path) ->
     # `drivesim up` starts the recorder first and the others once it has subscribed: the
     # recording holds every service's parameters as it started and physics from its first frame.
     first_seq: dict[str, int] = {}
-    keys: set[str] = set()  # over every file: the experiment's start and splits begin new ones
-    for path in recordings:
-        with open_recording(path) as rec:
-            for e in rec.raw():
-                key = e.key.split("/", 2)[2]
-                keys.add(key)
-                if path == recordings[0]:
-                    first_seq.setdefault(key, msgpack.unpackb(e.data)["seq"])
+    with open_recording(recordings[0]) as rec:
+        for e in rec.raw():
+            key = e.key.split("/", 2)[2]
+            first_seq.setdefault(key, msgpack.unpackb(e.data)["seq"])
     assert first_seq.get("physics/state") == 0, first_seq
+    # The parameters in any file (`topics`, every file's channels): the experiment's start and
+    # splits begin new files, and a service that starts last may publish after the first closed.
     for service in ("platform", "physics", "input", "cueing"):
-        assert any(k.startswith(f"params/{service}/") for k in keys), (service, sorted(keys))
+        assert any(f"/params/{service}/" in t for t in topics), (service, sorted(topics))
     assert (out / "fidelity" / "fidelity.md").exists()
     for where in ("recording", "results", "SSQ report", "cueing analysis"):
         assert where in done.stdout

@@ -144,7 +144,7 @@ def test_answers_that_come_bunched_after_a_stalled_serial_path_are_not_a_motor_w
     # 0.4 s, while the cue moves fast: as the flood did to the emulator's pty. The answers then come
     # together, each with the position the firmware had before its loop caught up. Read as the
     # present, they set a stale reference for the motor-power check (the old core latched
-    # motor_power_lost or tracking_error here).
+    # motor_power_lost here).
     rig = Rig()
     rig.plant.lag_s = 0.05  # the emulator's servo: a motor behind a fast cue by tens of counts
     rig.engage(sine())

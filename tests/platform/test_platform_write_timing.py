@@ -136,7 +136,7 @@ def test_a_jump_in_phase_is_not_taken_for_a_drift(jump_ms: float, at: float, jit
 
 def test_a_run_of_late_arrivals_does_not_carry_the_target_forward() -> None:
     # A hiccup of the sender's host: 40 arrivals in a row 4 ms late, in the newer half. Fewer than a
-    # quarter of the window, so the drift estimate (medians) ignores them; and more than the 1 %
+    # quarter of a half, so the drift estimate (interquartile means) ignores them; and more than the 1 %
     # the quantile leaves, so the target covers them, but by no more than their own lateness.
     period_ns = 2 * PERIOD_NS
     late = range(700, 740)
