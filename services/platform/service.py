@@ -800,6 +800,13 @@ class PlatformService(Core):
                 for k, v in self.selector.sources.items()
             },
             "frames_sent": safety.frames_sent if safety else 0,
+            # Read-back answers set aside (a corrupt reply further than a motor can travel;
+            # answers bunched after a stalled serial path, not judged): a rising count says the
+            # host or the cable is losing the controller before any fault does.
+            "read_back": {
+                "outliers": safety.feedback_outliers if safety else 0,
+                "stale_replies": safety.stale_replies if safety else 0,
+            },
             "engage_heartbeat": self._heartbeat_detail(),
             "limits": self.config.limits.fingerprint(),
             "limiter_lag": safety.limiter.lag_report() if safety else {},

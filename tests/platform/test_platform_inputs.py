@@ -214,6 +214,18 @@ def test_r6_a_sender_whose_clock_is_off_never_moves_the_seat_and_status_says_by_
         h.svc.link.close()
 
 
+def test_status_counts_the_read_backs_it_set_aside(rig: Harness) -> None:
+    """A corrupt answer (no checksum in the protocol) is set aside, and the operator sees it."""
+    rig.run(0.6, "study")
+    assert rig.svc.status_detail()["read_back"] == {"outliers": 0, "stale_replies": 0}
+    safety = rig.svc.safety
+    assert safety is not None
+    # Motor A answers from far beyond where it could have travelled since its last answer.
+    safety.feed_serial(rig.clock.now_ns(), smc3.encode_position_reply(1, 1000, 1000))
+    rig.run(0.1, "study")
+    assert rig.svc.status_detail()["read_back"]["outliers"] == 1
+
+
 def test_params_set_active_to_a_missing_instance_is_refused_mid_motion(rig: Harness) -> None:
     rig.engage("study")
     with pytest.raises(ControlError, match="not publishing"):
