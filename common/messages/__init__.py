@@ -5,6 +5,7 @@ Import the types from here: ``from drivesim.common.messages import VehicleState`
 
 from __future__ import annotations
 
+import functools
 import hashlib
 
 from drivesim.common.messages.base import (
@@ -68,6 +69,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 )
 
 
+@functools.cache  # the types are fixed at import; every status answer carries it
 def build_schema_hash() -> str:
     """One hash over every message schema: two builds that agree on it speak the same wire format."""
     h = hashlib.sha256()
