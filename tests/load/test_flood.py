@@ -72,8 +72,8 @@ def test_a_hostile_flood_kills_no_service_and_never_leaves_the_seat_latched_wher
 @pytest.mark.xfail(
     strict=False,
     reason="issue #17: under the flood the emulator still sees write gaps of 0.2-0.45 s on this 2-core VM: its "
-    "firmware thread waits in poll() for the kernel's tty work, starved on a vCPU full of real-time threads "
-    "(docs/platform.md, 'Where the read-back goes under the flood')",
+    "firmware thread waits in poll() for the kernel's tty work, a normal-priority kworker on a saturated host "
+    "(0-3 % idle during the flood; docs/platform.md, 'What starves that kworker')",
 )
 def test_while_active_under_the_flood_no_write_gap_exceeds_two_frames(flood_run: LoadedRun) -> None:
     modes = [m for m, _ in flood_run.seen]
