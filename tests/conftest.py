@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from drivesim.common.bus import Bus
-from drivesim.common.config import RigConfig
+from drivesim.common.config import RigConfig, ZenohSection
 from drivesim.common.runtime import wait_until
 from drivesim.services.launcher import wait_for_tcp
 
@@ -70,10 +70,11 @@ class Rig:
     name: str
     router: str
     procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
+    certs: str = ""  # a secured rig's certificate folder (drivesim certs init): its client is the operator
 
     @property
     def cfg(self) -> RigConfig:
-        return RigConfig().with_overrides(rig=self.name, router=self.router)
+        return RigConfig(zenoh=ZenohSection(certs=self.certs)).with_overrides(rig=self.name, router=self.router)
 
     @property
     def args(self) -> list[str]:

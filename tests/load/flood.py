@@ -32,7 +32,8 @@ from typing import Any
 import msgpack
 import zenoh
 
-from drivesim.common.config import is_loopback
+from drivesim.common.bus import zenoh_config
+from drivesim.common.config import ZenohSection, is_loopback
 from drivesim.common.messages.base import Struct, encode_reference
 from drivesim.common.topics import TOPICS, Kind
 
@@ -132,18 +133,30 @@ class FloodResult:
 
 
 def flood(
-    rig: str, router: str, seconds: float, *, seed: int = 1, pool: int = 64, stop: threading.Event | None = None
+    rig: str,
+    router: str,
+    seconds: float,
+    *,
+    seed: int = 1,
+    pool: int = 64,
+    stop: threading.Event | None = None,
+    certs: str = "",
+    identity: str = "",
 ) -> FloodResult:
-    """Flood for ``seconds``, or until ``stop`` is set."""
+    """Flood for ``seconds``, or until ``stop`` is set. With ``certs``: over mutual TLS as
+    ``identity`` (a secured rig, whose router refuses the puts that identity may not make)."""
     if not is_loopback(router):
         raise SystemExit(f"{router}: the flood only ever targets this machine (loopback)")
     rng = random.Random(seed)
     keys = flood_keys(rig, rng)
     payloads = {key: hostile_payloads(tp, rng, pool) for key, tp in keys}
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("connect/endpoints", json.dumps([router]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    if certs:
+        conf = zenoh_config(ZenohSection(router=router, certs=certs), "client", identity=identity)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps("client"))
+        conf.insert_json5("connect/endpoints", json.dumps([router]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
     sent = errors = 0
     with zenoh.open(conf) as session:
         pubs = [(session.declare_publisher(key), payloads[key]) for key, _ in keys]
@@ -170,10 +183,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--router", default="tcp/127.0.0.1:7447", help="the rig's router (loopback only)")
     p.add_argument("--seconds", type=float, default=60.0, help="how long to flood (default 60)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--certs", default="", help="a secured rig's certificate folder (drivesim certs init)")
+    p.add_argument("--identity", default="viewer", help="with --certs: whose certificate to flood as (default viewer)")
     args = p.parse_args(argv)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())  # stopped early: still say what was sent
-    r = flood(args.rig, args.router, args.seconds, seed=args.seed, stop=stop)
+    r = flood(args.rig, args.router, args.seconds, seed=args.seed, stop=stop, certs=args.certs, identity=args.identity)
     print(f"flood: {r.sent} messages on {r.keys} keys in {r.seconds:.1f} s ({r.rate:.0f}/s), {r.errors} refused")
     return 0
 

@@ -21,6 +21,9 @@ import pytest
 from drivesim.common.bus import Bus
 from drivesim.common.messages import ControlRequest
 from drivesim.common.runtime import wait_until
+from drivesim.common.security import rig_identities
+from drivesim.services import certs
+from drivesim.services.registry import SERVICES as REGISTRY
 from tests.conftest import Rig, free_port
 from tests.support.arming import arm_until_active
 
@@ -62,11 +65,20 @@ class LoadedRun:
 
 
 def run_loaded(
-    tmp_path_factory: pytest.TempPathFactory, name: str, start_load: Callable[[Rig], subprocess.Popen]
+    tmp_path_factory: pytest.TempPathFactory,
+    name: str,
+    start_load: Callable[[Rig], subprocess.Popen],
+    secured: bool = False,
 ) -> LoadedRun:
-    """Start the rig, arm the seat until ACTIVE, start the load, watch until the load ends."""
-    rig = Rig(name=f"t{uuid.uuid4().hex[:10]}", router=f"tcp/127.0.0.1:{free_port()}")
+    """Start the rig, arm the seat until ACTIVE, start the load, watch until the load ends.
+    ``secured``: mutual TLS and the router's access list, a certificate per identity (``rig.certs``)."""
     tmp_path = tmp_path_factory.mktemp(name)
+    if secured:
+        folder = tmp_path / "certs"
+        certs.init(folder, rig_identities(REGISTRY), certs.rig_addresses(None))
+        rig = Rig(name=f"t{uuid.uuid4().hex[:10]}", router=f"tls/127.0.0.1:{free_port()}", certs=str(folder))
+    else:
+        rig = Rig(name=f"t{uuid.uuid4().hex[:10]}", router=f"tcp/127.0.0.1:{free_port()}")
     run_dir = tmp_path_factory.mktemp("run")  # the platform's port claim stays in the test's own folder
     run_dir.chmod(0o700)
     with pytest.MonkeyPatch.context() as mp:
@@ -80,8 +92,9 @@ def run_loaded(
 def _run(rig: Rig, tmp_path: Path, start_load: Callable[[Rig], subprocess.Popen]) -> LoadedRun:
     rig_file = tmp_path / "rig.toml"
     link = tmp_path / "smc3"
+    secured = f'[zenoh]\nrouter = "{rig.router}"\ncerts = "{rig.certs}"\n' if rig.certs else ""
     rig_file.write_text(
-        f'[services.emulator]\nlink = "{link}"\n[services.platform]\nserial_port = "{link}"\n'
+        f'{secured}[services.emulator]\nlink = "{link}"\n[services.platform]\nserial_port = "{link}"\n'
         f'[services.viewer]\nport = 0\ndriver_port = 0\n[services.recorder]\noutput_dir = "{tmp_path / "runs"}"\n'
     )
     with open(tmp_path / "up.log", "wb") as log:

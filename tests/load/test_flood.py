@@ -27,6 +27,11 @@ from tests.load.loaded_rig import (
 pytestmark = pytest.mark.slow
 
 FLOOD_S = float(os.environ.get("DRIVESIM_FLOOD_S", "60"))
+SECURED_FLOOD = pytest.mark.skipif(
+    not os.environ.get("DRIVESIM_TIMING_ACCEPTANCE"),
+    reason="a second 60 s flood, on a secured rig: a load measurement run by hand on a quiet machine "
+    "(DRIVESIM_TIMING_ACCEPTANCE=1); CI runs the open rig's flood above",
+)
 
 
 @pytest.fixture(scope="module")
@@ -81,3 +86,35 @@ def test_while_active_under_the_flood_no_write_gap_exceeds_two_frames(flood_run:
         pytest.skip("the seat was parked: the other outcome the issue allows")
     gaps = write_gaps(flood_run)
     assert gaps[-1] <= 2 * FRAME_S + 0.001, f"write gap {gaps[-1] * 1e3:.1f} ms"
+
+
+@pytest.fixture(scope="module")
+def secured_flood_run(tmp_path_factory: pytest.TempPathFactory) -> LoadedRun:
+    """The same flood on a secured rig (mutual TLS, the router's access list), sent with the
+    viewer's certificate: a rig process gone wrong, or a stranger who took its key. The viewer may
+    put only on its own keys; the router refuses the rest before they reach any service."""
+
+    def flood(rig: Rig) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-m", "tests.load.flood", "--rig", rig.name, "--router", rig.router,
+             "--seconds", str(FLOOD_S), "--certs", rig.certs, "--identity", "viewer"],
+            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+
+    return run_loaded(tmp_path_factory, "secured-flood", flood, secured=True)
+
+
+@SECURED_FLOOD
+def test_on_a_secured_rig_the_flood_kills_no_service_and_never_leaves_the_seat_latched_where_it_stands(
+    secured_flood_run: LoadedRun,
+) -> None:
+    """The router refuses every put the viewer may not make, yet on a secured rig every sample
+    passes the router, the frames too: the flood still costs the router and the host (2026-12-21
+    on 2 cores: the watchdog parked, docs/platform.md, 'A hostile flood'). The verdict is the
+    open rig's: ACTIVE throughout or parked, never latched where the seat stands."""
+    run = secured_flood_run
+    sent = re.search(r"flood: (\d+) messages on (\d+) keys in ([\d.]+) s \((\d+)/s\)", run.load_output)
+    print(f"\nsecured flood: {sent.group(0) if sent else run.load_output.strip()}\n{describe(run)}")
+    assert sent is not None and int(sent.group(1)) > 0
+    assert run.alive and all(run.alive.values()), run.alive
+    check_never_latched_where_it_stands(run)
