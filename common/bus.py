@@ -428,6 +428,16 @@ class Publisher(Generic[M]):
         except Exception:  # closed
             return False
 
+    def on_match(self, callback: Callable[[], None]) -> Any:
+        """Call ``callback`` (on a Zenoh thread: never block there) whenever a subscriber for
+        this key becomes known after none was; keep the returned listener to keep it listening."""
+
+        def changed(status: Any) -> None:
+            if status.matching:
+                callback()
+
+        return self._z.declare_matching_listener(changed)
+
     def put_raw(self, payload: bytes) -> None:
         """Put bytes as they are (replay, and tests that attack subscribers)."""
         self._z.put(payload)

@@ -20,6 +20,7 @@ service never blocks ``step()``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -346,6 +347,10 @@ class ServiceShell:
             t = topic(out.topic)
             self._pub_keys[name] = (t, t.key.format(**out.values))
         self._params_pub = self.bus.publisher("params", service=self.service, instance=self.instance)
+        # Set when the starting parameters went out before anyone had subscribed to them, and a
+        # subscriber (the recorder) has since come: they are said once more, from the loop.
+        self._params_heard_late = threading.Event()
+        self._params_listener: Any = None
         self.bus.queryable("status", self._on_status, service=self.service, instance=self.instance)
         self.bus.queryable("control", self._on_control, service=self.service, instance=self.instance)
         if self.core.watch_services:
@@ -458,6 +463,30 @@ class ServiceShell:
             self.last_error = f"control {op}: {type(exc).__name__}: {exc}"
             return ControlReply(ok=False, error=self.last_error)
 
+    def _publish_starting_params(self) -> None:
+        heard = self._params_pub.matched()
+        self.publish_params(self.core.params.as_dict(), "config")
+        if not heard:
+            # A recorder that starts after this service (the box's platform before the PC), or
+            # whose subscription reached this session late (a loaded host: the demo's recording
+            # once had no parameters of a service), would never see them: say them again then.
+            def heard_late() -> None:
+                self._params_heard_late.set()
+                self.waker.poke()
+
+            self._params_listener = self._params_pub.on_match(heard_late)
+
+    def _say_params_again_if_heard_late(self) -> bool:
+        if not self._params_heard_late.is_set():
+            return False
+        self._params_heard_late.clear()
+        listener, self._params_listener = self._params_listener, None
+        if listener is not None:
+            with contextlib.suppress(Exception):
+                listener.undeclare()  # once is enough: later parameter changes go out anyway
+        self.publish_params(self.core.params.as_dict(), "config")
+        return True
+
     def publish_params(self, changed: dict[str, Any], source: str) -> None:
         self._params_pub.put(
             ParamChange(
@@ -548,6 +577,7 @@ class ServiceShell:
 
     def _run_controls(self, now_ns: int) -> bool:
         """Apply pending control requests and liveliness changes; True if there were any."""
+        self._say_params_again_if_heard_late()
         with self._pending_lock:
             pending, self._pending = self._pending, []
             alive, self._alive_events = self._alive_events, []
@@ -604,7 +634,7 @@ class ServiceShell:
         """Run until asked to stop; returns a process exit code."""
         self._declare()
         self._await_recorder()
-        self.publish_params(self.core.params.as_dict(), "config")
+        self._publish_starting_params()
         self._publish(self.core.start(self.clock.now_ns()))
         self._send_calls()
         self.lifecycle = Lifecycle.RUNNING
