@@ -5,7 +5,6 @@ live stack and in parallel without colliding."""
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from drivesim.common.bus import Bus
 from drivesim.common.config import RigConfig, ZenohSection
 from drivesim.common.runtime import wait_until
 from drivesim.services.launcher import wait_for_tcp
+from tests.support.processes import stop_all
 
 REPO = Path(__file__).resolve().parent.parent
 SUPPORT = REPO / "tests" / "support"
@@ -111,15 +111,7 @@ class Rig:
                     raise
 
     def stop_all(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs:
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_all(self.procs)
 
 
 @pytest.fixture

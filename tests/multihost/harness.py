@@ -31,6 +31,7 @@ from drivesim.services import certs
 from drivesim.services.launcher import wait_for_tcp
 from drivesim.services.registry import SERVICES
 from tests.conftest import free_port
+from tests.support.processes import stop_all
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -107,15 +108,7 @@ class Processes:
         return proc
 
     def stop_all(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs:
-            try:
-                proc.wait(timeout=6)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+        stop_all(self.procs, timeout_s=6.0, whole_group=True)  # each host's process leads its own session
 
 
 def drivesim(*args: str) -> list[str]:
