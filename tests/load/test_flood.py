@@ -50,23 +50,19 @@ def flood_run(tmp_path_factory: pytest.TempPathFactory) -> LoadedRun:
 
 
 def test_a_hostile_flood_kills_no_service(flood_run: LoadedRun) -> None:
-    """What already holds here, so CI fails if it stops holding (the seat's outcome is the xfail
-    below): the flood ran, and every service answered its status query after it."""
+    """The flood ran, and every service answered its status query after it."""
     sent = re.search(r"flood: (\d+) messages on (\d+) keys", flood_run.load_output)
     assert sent is not None and int(sent.group(1)) > 0, flood_run.load_output
     assert flood_run.alive and all(flood_run.alive.values()), flood_run.alive
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="issue #17: since the platform judges lost drive against the target the firmware holds and skips "
-    "answers bunched after a stall, 4 of 4 quiet 60 s runs stayed ACTIVE or parked (6 of 8 with the first fix "
-    "alone); kept non-strict until it has a record on a shared CI host, where the kernel's tty work (a "
-    "normal-priority kworker) starves worst (docs/platform.md, 'A hostile flood'); every service stays alive",
-)
 def test_a_hostile_flood_kills_no_service_and_never_leaves_the_seat_latched_where_it_stands(
     flood_run: LoadedRun,
 ) -> None:
+    """ACTIVE throughout, or parked (the host could not keep up): never latched where the seat
+    stands. An expected failure until the platform judged lost drive against the target the
+    firmware holds and set aside answers bunched after a stall (2026-12-21); since then every run
+    seen, quiet or in CI, ended in an allowed outcome (docs/platform.md, 'A hostile flood')."""
     run = flood_run
     sent = re.search(r"flood: (\d+) messages on (\d+) keys in ([\d.]+) s \((\d+)/s\)", run.load_output)
     print(f"\nflood: {sent.group(0) if sent else run.load_output.strip()}\n{describe(run)}")
