@@ -346,7 +346,10 @@ class ServiceShell:
                 self._pubs[name] = self.bus.publisher(out.topic, **out.values)
             t = topic(out.topic)
             self._pub_keys[name] = (t, t.key.format(**out.values))
-        self._params_pub = self.bus.publisher("params", service=self.service, instance=self.instance)
+        # Parameter changes are put from the loop (a params.set, the starting ones said again),
+        # and the key is BLOCK: through a thread of its own, so a congested or cut link never
+        # holds the loop (the platform's runs the watchdog).
+        self._params_pub = self.bus.background_publisher("params", service=self.service, instance=self.instance)
         # Set when the starting parameters went out before anyone had subscribed to them, and a
         # subscriber (the recorder) has since come: they are said once more, from the loop.
         self._params_heard_late = threading.Event()
@@ -464,7 +467,7 @@ class ServiceShell:
             return ControlReply(ok=False, error=self.last_error)
 
     def _publish_starting_params(self) -> None:
-        heard = self._params_pub.matched()
+        heard = self._params_pub.pub.matched()
         self.publish_params(self.core.params.as_dict(), "config")
         if not heard:
             # A recorder that starts after this service (the box's platform before the PC), or
@@ -474,7 +477,7 @@ class ServiceShell:
                 self._params_heard_late.set()
                 self.waker.poke()
 
-            self._params_listener = self._params_pub.on_match(heard_late)
+            self._params_listener = self._params_pub.pub.on_match(heard_late)
 
     def _say_params_again_if_heard_late(self) -> bool:
         if not self._params_heard_late.is_set():
@@ -627,7 +630,7 @@ class ServiceShell:
                 return
         except Exception:  # no answer about liveliness: start as before
             return
-        if not wait_until(self._params_pub.matched, self.RECORDER_MATCH_S, interval_s=0.005):
+        if not wait_until(self._params_pub.pub.matched, self.RECORDER_MATCH_S, interval_s=0.005):
             log.warning("%s: no word of the recorder's subscription in %.0f s", self.service, self.RECORDER_MATCH_S)
 
     def run(self, ready: Callable[[], None] | None = None) -> int:
@@ -657,7 +660,7 @@ class ServiceShell:
                 except Exception:
                     log.exception("%s stop failed", self.service)
                 self._run_controls(self.clock.now_ns())
-            for name, pub in self._background.items():
+            for name, pub in [*self._background.items(), ("params", self._params_pub)]:
                 if not pub.flush(timeout_s=1.0):
                     log.warning("%s: the last %s messages were not all sent", self.service, name)
             self._finish_calls(timeout_s=5.0)

@@ -1,19 +1,22 @@
-"""A service's starting parameters reach a recorder that subscribes after the service started (the
-box's platform before the PC's recorder; or a subscription that reached the service late on a
-loaded host): the shell says them once more when the first subscriber appears. A real router,
-a shell in this process, and the test's own subscription as the late recorder."""
+"""How a service's shell puts its parameters: the starting ones reach a recorder that subscribes
+after the service started (the box's platform before the PC's recorder; or a subscription that
+reached the service late on a loaded host), and no parameter put ever holds the loop (the
+platform's runs the watchdog). A real router, shells in this process, the test as the late
+recorder and as the operator."""
 
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
+from typing import Any
 
 import pytest
 
-from drivesim.common.bus import Bus
+from drivesim.common.bus import Bus, Publisher
 from drivesim.common.clock import SystemClock
-from drivesim.common.config import Params
-from drivesim.common.messages import ParamChange
-from drivesim.common.runtime import Core, ServiceShell, wait_until
+from drivesim.common.config import Params, param
+from drivesim.common.messages import ControlRequest, Message, ParamChange
+from drivesim.common.runtime import Core, Inbox, ServiceShell, wait_until
 
 from .conftest import Rig
 
@@ -46,5 +49,62 @@ def test_the_starting_parameters_reach_a_subscriber_that_comes_after_the_start(r
             assert not wait_until(lambda: said() and len(heard) > 1, 0.5), heard
             late.close()
         finally:
+            shell.request_stop()
+            thread.join(10.0)
+
+
+@dataclass
+class TickerParams(Params):
+    gain: float = param(1.0, "a live parameter to change")
+
+
+class Ticker(Core):
+    """Steps every 10 ms, counting its steps."""
+
+    service = "ticker"
+    params_type = TickerParams
+
+    def __init__(self, params: Params, instance: str = "main") -> None:
+        super().__init__(params, instance)
+        self.steps = 0
+        self._next = 0
+
+    def next_wakeup_ns(self, now_ns: int) -> int | None:
+        return self._next
+
+    def step(self, now_ns: int, inbox: Inbox) -> list[tuple[str, Message]]:
+        self.steps += 1
+        self._next = now_ns + 10_000_000
+        return []
+
+
+def test_a_parameter_put_that_blocks_never_holds_the_loop(rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The params key is BLOCK: on a congested or cut link its put waits. Here every params put
+    waits until the test ends; a params.set must still be answered and the loop keep stepping."""
+    link_free = threading.Event()
+    send = Publisher.send
+
+    def congested(self: Publisher[Any], msg: Any) -> None:
+        if self.topic.name == "params":
+            link_free.wait(30.0)
+        send(self, msg)
+
+    monkeypatch.setattr(Publisher, "send", congested)
+    core = Ticker(TickerParams())
+    with Bus.open(rig.cfg, "peer") as service_bus, Bus.open(rig.cfg, "peer") as operator:
+        shell = ServiceShell(core, service_bus, SystemClock())
+        ready = threading.Event()
+        thread = threading.Thread(target=shell.run, kwargs={"ready": ready.set})
+        thread.start()
+        try:
+            assert ready.wait(10.0)
+            reply = operator.query(
+                "control", ControlRequest(op="params.set", args={"gain": 2.0}), service="ticker", instance="main"
+            ).replies
+            assert reply and reply[0][1].ok, reply  # answered, though its put is still waiting
+            before = core.steps
+            assert wait_until(lambda: core.steps >= before + 20, 5.0), "the loop stopped stepping"
+        finally:
+            link_free.set()
             shell.request_stop()
             thread.join(10.0)
