@@ -141,7 +141,7 @@ def flood(
     pool: int = 64,
     stop: threading.Event | None = None,
     certs: str = "",
-    identity: str = "",
+    identity: str = "viewer",
 ) -> FloodResult:
     """Flood for ``seconds``, or until ``stop`` is set. With ``certs``: over mutual TLS as
     ``identity`` (a secured rig, whose router refuses the puts that identity may not make)."""
