@@ -19,6 +19,7 @@ from drivesim.common.messages import ControlRequest, Message, ParamChange
 from drivesim.common.runtime import Core, Inbox, ServiceShell, wait_until
 
 from .conftest import Rig
+from .support.shells import running
 
 pytestmark = pytest.mark.slow
 
@@ -29,28 +30,24 @@ class Idle(Core):
 
 
 def test_the_starting_parameters_reach_a_subscriber_that_comes_after_the_start(rig: Rig) -> None:
-    with Bus.open(rig.cfg, "peer") as service_bus, Bus.open(rig.cfg, "peer") as late_bus:
-        shell = ServiceShell(Idle(Params()), service_bus, SystemClock())
-        ready = threading.Event()
-        thread = threading.Thread(target=shell.run, kwargs={"ready": ready.set})
-        thread.start()
-        try:
-            assert ready.wait(10.0)  # running: its starting parameters went out, to nobody
-            late = late_bus.subscriber("params", "queue", service="idle", instance="main")
-            heard: list[ParamChange] = []
+    # Once running, its starting parameters have gone out, to nobody.
+    with (
+        Bus.open(rig.cfg, "peer") as service_bus,
+        Bus.open(rig.cfg, "peer") as late_bus,
+        running(ServiceShell(Idle(Params()), service_bus, SystemClock())),
+    ):
+        late = late_bus.subscriber("params", "queue", service="idle", instance="main")
+        heard: list[ParamChange] = []
 
-            def said() -> bool:
-                heard.extend(item.msg for item in late.drain())
-                return bool(heard)
+        def said() -> bool:
+            heard.extend(item.msg for item in late.drain())
+            return bool(heard)
 
-            assert wait_until(said, 10.0), "the starting parameters never reached the late subscriber"
-            assert heard[0].source == "config" and heard[0].params == Params().as_dict()
-            # Once: a later look finds no repeat (the loop wakes at least every 100 ms).
-            assert not wait_until(lambda: said() and len(heard) > 1, 0.5), heard
-            late.close()
-        finally:
-            shell.request_stop()
-            thread.join(10.0)
+        assert wait_until(said, 10.0), "the starting parameters never reached the late subscriber"
+        assert heard[0].source == "config" and heard[0].params == Params().as_dict()
+        # Once: a later look finds no repeat (the loop wakes at least every 100 ms).
+        assert not wait_until(lambda: said() and len(heard) > 1, 0.5), heard
+        late.close()
 
 
 @dataclass
@@ -92,19 +89,14 @@ def test_a_parameter_put_that_blocks_never_holds_the_loop(rig: Rig, monkeypatch:
     monkeypatch.setattr(Publisher, "send", congested)
     core = Ticker(TickerParams())
     with Bus.open(rig.cfg, "peer") as service_bus, Bus.open(rig.cfg, "peer") as operator:
-        shell = ServiceShell(core, service_bus, SystemClock())
-        ready = threading.Event()
-        thread = threading.Thread(target=shell.run, kwargs={"ready": ready.set})
-        thread.start()
         try:
-            assert ready.wait(10.0)
-            reply = operator.query(
-                "control", ControlRequest(op="params.set", args={"gain": 2.0}), service="ticker", instance="main"
-            ).replies
-            assert reply and reply[0][1].ok, reply  # answered, though its put is still waiting
-            before = core.steps
-            assert wait_until(lambda: core.steps >= before + 20, 5.0), "the loop stopped stepping"
+            with running(ServiceShell(core, service_bus, SystemClock())):
+                reply = operator.query(
+                    "control", ControlRequest(op="params.set", args={"gain": 2.0}), service="ticker", instance="main"
+                ).replies
+                assert reply and reply[0][1].ok, reply  # answered, though its put is still waiting
+                before = core.steps
+                assert wait_until(lambda: core.steps >= before + 20, 5.0), "the loop stopped stepping"
+                link_free.set()  # the link frees before the shell stops: its stop flushes what waits
         finally:
             link_free.set()
-            shell.request_stop()
-            thread.join(10.0)
