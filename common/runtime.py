@@ -479,16 +479,15 @@ class ServiceShell:
 
             self._params_listener = self._params_pub.pub.on_match(heard_late)
 
-    def _say_params_again_if_heard_late(self) -> bool:
+    def _say_params_again_if_heard_late(self) -> None:
         if not self._params_heard_late.is_set():
-            return False
+            return
         self._params_heard_late.clear()
         listener, self._params_listener = self._params_listener, None
         if listener is not None:
             with contextlib.suppress(Exception):
                 listener.undeclare()  # once is enough: later parameter changes go out anyway
         self.publish_params(self.core.params.as_dict(), "config")
-        return True
 
     def publish_params(self, changed: dict[str, Any], source: str) -> None:
         self._params_pub.put(

@@ -6,7 +6,6 @@ router and sessions; a callback subscriber on the same key tells when the sample
 
 from __future__ import annotations
 
-import threading
 import time
 import typing
 
@@ -25,6 +24,7 @@ from drivesim.common.messages import (
 )
 from drivesim.common.runtime import Core, Inbox, Input, ServiceShell, wait_until
 from tests.conftest import Rig
+from tests.support.shells import running
 
 
 def event(n: int) -> PlatformEvent:
@@ -132,25 +132,20 @@ class LooksWhenAsked(Core):
 
 def test_the_shell_takes_a_pull_input_only_when_the_core_looks_at_it(rig: Rig) -> None:
     core = LooksWhenAsked(Params())
-    with Bus.open(rig.cfg, "peer") as service_bus, rig.client() as bus:
-        shell = ServiceShell(core, service_bus, SystemClock())
-        ready = threading.Event()
-        thread = threading.Thread(target=shell.run, kwargs={"ready": ready.set})
-        thread.start()
-        try:
-            assert ready.wait(10.0)
-            witness = bus.subscriber("platform_events", "queue")
-            seat, ticks = bus.publisher("platform_events"), bus.publisher("physics_events")
-            tick = PhysicsEvent(kind=PhysicsEventKind.LAP, sim_time=0.0, lap=1)
-            for n in range(20):
-                seat.put(event(n))
-                ticks.put(tick)
-            assert wait_until(lambda: witness.received >= 20 and core.steps >= 20, 10.0), (witness.received, core.steps)
-            pulled = shell._subs["seat"]
-            assert pulled.received == 0  # twenty steps, and the input was never decoded
-            reply = bus.query("control", ControlRequest(op="look"), service="looker", instance="main").replies
-            assert reply and reply[0][1].ok and reply[0][1].result == {"detail": "19"}
-            assert pulled.received == 1  # only the newest, once, when the core looked
-        finally:
-            shell.request_stop()
-            thread.join(10.0)
+    with (
+        Bus.open(rig.cfg, "peer") as service_bus,
+        rig.client() as bus,
+        running(ServiceShell(core, service_bus, SystemClock())) as shell,
+    ):
+        witness = bus.subscriber("platform_events", "queue")
+        seat, ticks = bus.publisher("platform_events"), bus.publisher("physics_events")
+        tick = PhysicsEvent(kind=PhysicsEventKind.LAP, sim_time=0.0, lap=1)
+        for n in range(20):
+            seat.put(event(n))
+            ticks.put(tick)
+        assert wait_until(lambda: witness.received >= 20 and core.steps >= 20, 10.0), (witness.received, core.steps)
+        pulled = shell._subs["seat"]
+        assert pulled.received == 0  # twenty steps, and the input was never decoded
+        reply = bus.query("control", ControlRequest(op="look"), service="looker", instance="main").replies
+        assert reply and reply[0][1].ok and reply[0][1].result == {"detail": "19"}
+        assert pulled.received == 1  # only the newest, once, when the core looked
